@@ -1,0 +1,248 @@
+"""The Reacher environment: the task's interface, its mechanics, its score scale and its errors."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import reacher_lib as rl
+
+
+@pytest.fixture(scope="module")
+def env():
+    with rl.ReacherEnv(seed=0) as env:
+        yield env
+
+
+def run_episode(env, policy, seed):
+    """Arm scores of one whole episode, and the last step's flags."""
+    obs, _ = env.reset(seed=seed)
+    scores = np.zeros(env.num_arms)
+    for step in range(env.max_steps):
+        obs, reward, terminated, truncated, _ = env.step(policy(obs))
+        scores += reward
+    return scores, terminated, truncated
+
+
+def test_interface_sizes(env):
+    assert (env.num_arms, env.observation_size, env.action_size, env.max_steps) == (20, 33, 4, 1000)
+
+
+def test_reset_and_step_shapes_and_dtypes(env):
+    obs, info = env.reset(seed=1)
+    assert obs.shape == (20, 33) and obs.dtype == np.float32
+    assert isinstance(info, dict)
+    obs, reward, terminated, truncated, info = env.step(np.zeros((20, 4)))
+    assert obs.shape == (20, 33) and obs.dtype == np.float32
+    for flags in (reward, terminated, truncated):
+        assert flags.shape == (20,)
+    assert terminated.dtype == bool and truncated.dtype == bool
+    assert info["goal_distance"].shape == (20,)
+
+
+def test_observation_layout_covers_33_floats_in_order():
+    spans = list(rl.OBSERVATION_LAYOUT.values())
+    assert spans[0].start == 0 and spans[-1].stop == 33
+    assert all(a.stop == b.start for a, b in zip(spans, spans[1:]))
+    assert [k for k in rl.OBSERVATION_LAYOUT][:4] == [
+        "upper_position", "upper_quaternion", "upper_angular_velocity", "upper_velocity"]
+
+
+def test_reset_hangs_every_arm_straight_down_at_rest(env):
+    obs, _ = env.reset(seed=2)
+    L = rl.OBSERVATION_LAYOUT
+    np.testing.assert_allclose(obs[:, L["upper_position"]], [[0, 0, -3.5]] * 20, atol=1e-5)
+    np.testing.assert_allclose(obs[:, L["forearm_position"]], [[0, 0, -10]] * 20, atol=1e-5)
+    np.testing.assert_allclose(obs[:, L["hand_position"]], [[0, 0, -13]] * 20, atol=1e-5)
+    np.testing.assert_allclose(obs[:, L["upper_quaternion"]], [[0, 0, 0, 1]] * 20, atol=1e-6)
+    for name in ("upper_angular_velocity", "upper_velocity", "forearm_angular_velocity", "forearm_velocity"):
+        np.testing.assert_allclose(obs[:, L[name]], 0, atol=1e-6)
+
+
+def test_goals_circle_at_radius_8_one_unit_below_the_shoulder(env):
+    obs, _ = env.reset(seed=3)
+    L = rl.OBSERVATION_LAYOUT
+    goal, speed = obs[:, L["goal_position"]], obs[:, L["goal_speed"]][:, 0]
+    np.testing.assert_allclose(np.hypot(goal[:, 0], goal[:, 1]), 8, rtol=1e-5)
+    np.testing.assert_allclose(goal[:, 2], -1)
+    assert np.all(np.abs(speed) < 1) and speed.std() > 0.2  # uniform in (-1, 1) degrees per physics step
+    next_goal = env.step(np.zeros((20, 4)))[0][:, L["goal_position"]]
+    turned = np.degrees(np.arctan2(next_goal[:, 1], next_goal[:, 0]) - np.arctan2(goal[:, 1], goal[:, 0]))
+    np.testing.assert_allclose((turned + 180) % 360 - 180, 4 * speed, atol=1e-3)  # 4 physics steps
+
+
+def test_hand_observation_is_live(env):
+    env.reset(seed=4)
+    obs = env.step(np.ones((20, 4)))[0]
+    for _ in range(10):
+        obs = env.step(np.ones((20, 4)))[0]
+    obs, _, _, _, info = env.step(np.ones((20, 4)))
+    L = rl.OBSERVATION_LAYOUT
+    hand, goal = obs[:, L["hand_position"]], obs[:, L["goal_position"]]
+    assert np.abs(hand - [0, 0, -13]).max() > 1.0
+    np.testing.assert_allclose(info["goal_distance"], np.linalg.norm(hand - goal, axis=1), atol=1e-4)
+
+
+def test_actions_are_clipped_to_one(env):
+    env.reset(seed=5)
+    big = env.step(np.full((20, 4), 50.0))[0]
+    env.reset(seed=5)
+    one = env.step(np.ones((20, 4)))[0]
+    np.testing.assert_array_equal(big, one)
+
+
+def test_reward_is_one_hundredth_per_physics_step_in_the_goal():
+    # A goal radius larger than the arm's reach puts every hand in its goal at every physics step.
+    with rl.ReacherEnv(4, seed=0, goal_radius=100.0) as env:
+        scores, _, _ = run_episode(env, lambda obs: np.zeros((4, 4)), seed=0)
+    np.testing.assert_allclose(scores, 40.0)  # 0.01 x 4 physics steps x 1000 steps
+    with rl.ReacherEnv(4, seed=0, goal_radius=1e-3) as env:
+        scores, _, _ = run_episode(env, lambda obs: np.zeros((4, 4)), seed=0)
+    np.testing.assert_array_equal(scores, 0.0)
+
+
+def test_step_rewards_are_whole_physics_steps(env):
+    env.reset(seed=6)
+    policy = rl.scripted_policy(env)
+    obs, _ = env.reset(seed=6)
+    rewards = []
+    for _ in range(200):
+        obs, reward, _, _, _ = env.step(policy(obs))
+        rewards.append(reward)
+    rewards = np.array(rewards)
+    ticks = rewards / 0.01
+    np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-9)
+    assert rewards.min() == 0 and rewards.max() == pytest.approx(0.04)
+
+
+def test_episode_truncates_every_arm_at_1000_steps_and_never_terminates(env):
+    env.reset(seed=7)
+    for step in range(1, 1001):
+        _, _, terminated, truncated, _ = env.step(np.zeros((20, 4)))
+        assert not terminated.any()
+        assert truncated.all() == (step == 1000) and truncated.any() == (step == 1000)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((20, 4)))
+    env.reset()  # and a new episode starts
+    assert not env.step(np.zeros((20, 4)))[3].any()
+
+
+def test_same_seed_and_actions_give_identical_episodes():
+    def trajectory(seed):
+        with rl.ReacherEnv(5, seed=seed) as env:
+            actions = np.random.default_rng(123).uniform(-1, 1, (50, 5, 4))
+            out = [env.reset()[0]]
+            for a in actions:
+                obs, reward, *_ = env.step(a)
+                out += [obs, reward]
+        return out
+
+    first, again, other = trajectory(11), trajectory(11), trajectory(12)
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(first[0], other[0])
+
+
+def test_reset_with_a_seed_repeats_and_without_one_moves_on(env):
+    a = env.reset(seed=8)[0]
+    b = env.reset()[0]
+    c = env.reset(seed=8)[0]
+    np.testing.assert_array_equal(a, c)
+    assert not np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((20, 3)), np.zeros(80), np.zeros((19, 4)), [[0.0] * 4]])
+def test_wrong_action_shape_is_a_value_error_naming_the_shape(env, bad):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"\(20, 4\)"):
+        env.step(bad)
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_actions_are_a_value_error(env, value):
+    env.reset(seed=0)
+    actions = np.zeros((20, 4))
+    actions[3, 2] = value
+    with pytest.raises(ValueError, match=r"\(20, 4\).*finite"):
+        env.step(actions)
+    assert env.step(np.zeros((20, 4)))[0].shape == (20, 33)  # the episode goes on unharmed
+
+
+def test_non_numeric_actions_are_a_value_error(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"\(20, 4\)"):
+        env.step("left")
+
+
+def test_step_before_reset_and_after_close_are_runtime_errors():
+    env = rl.ReacherEnv(2)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((2, 4)))
+    env.close()
+    env.close()  # twice is harmless
+    for call in (lambda: env.reset(), lambda: env.step(np.zeros((2, 4))), lambda: env.render()):
+        with pytest.raises(RuntimeError, match="closed"):
+            call()
+
+
+@pytest.mark.parametrize("kwargs", [dict(num_arms=0), dict(num_arms=2.5), dict(goal_radius=0),
+                                    dict(goal_speed=-1), dict(render_mode="video")])
+def test_bad_constructor_arguments_are_value_errors(kwargs):
+    with pytest.raises(ValueError, match=next(iter(kwargs))):
+        rl.ReacherEnv(**kwargs)
+
+
+def test_render_is_an_rgb_picture_showing_the_green_goals(env):
+    env.reset(seed=9)
+    image = env.render(160, 120)
+    assert image.shape == (120, 160, 3) and image.dtype == np.uint8
+    r, g, b = (image[..., i].astype(int) for i in range(3))
+    assert ((g > r + 60) & (g > b + 60)).sum() > 20  # goal spheres are green
+    assert (image < 250).any(axis=2).mean() > 0.01  # and there is more than white background
+
+
+def test_nothing_from_pybullets_c_code_reaches_the_output():
+    code = ("import reacher_lib as rl\n"
+            "with rl.ReacherEnv(2, seed=0) as env:\n"
+            "    env.reset(); env.step([[0.0] * 4] * 2); env.render(32, 24)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == "" and done.stderr == ""
+
+
+def test_random_actions_score_near_zero(env):
+    scores, _, _ = run_episode(env, rl.random_policy(env, seed=0), seed=10)
+    assert 0.0 <= scores.mean() < 1.5  # a solved agent scores 30 or more
+
+
+def test_scripted_controller_solves_the_task(env):
+    scores, _, _ = run_episode(env, rl.scripted_policy(env), seed=11)
+    assert scores.mean() >= 30.0
+    assert scores.max() <= 40.0
+
+
+def test_forward_kinematics_matches_the_simulated_arms(env):
+    obs, _ = env.reset(seed=0)
+    policy = rl.random_policy(env, seed=1)
+    for _ in range(30):
+        obs = env.step(policy(obs))[0]
+    q, _ = env.joint_states()
+    hand = obs[:, rl.OBSERVATION_LAYOUT["hand_position"]]
+    np.testing.assert_allclose(rl.arm_forward_kinematics(q), hand, atol=1e-4)
+
+
+def test_inverse_kinematics_puts_the_hand_on_the_target():
+    rng = np.random.default_rng(0)
+    target = rng.normal(size=(50, 3))
+    target *= rng.uniform(2, 12.5, (50, 1)) / np.linalg.norm(target, axis=1, keepdims=True)
+    q = rl.arm_inverse_kinematics(target)
+    np.testing.assert_allclose(rl.arm_forward_kinematics(q), target, atol=1e-6)
+
+
+def test_evaluate_returns_a_score_per_episode_and_arm():
+    with rl.ReacherEnv(3, seed=0) as env:
+        scores = rl.evaluate(env, lambda obs: np.zeros((3, 4)), episodes=2, seed=0)
+        assert scores.shape == (2, 3)
+        with pytest.raises(ValueError, match="episodes"):
+            rl.evaluate(env, lambda obs: np.zeros((3, 4)), episodes=0)
