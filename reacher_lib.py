@@ -13,16 +13,23 @@ same score scale (0.01 per physics step with the hand in the goal, about 40 per 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import ctypes
+import dataclasses
 import json
 import math
 import os
 import sys
+import tempfile
 import time
-from typing import Callable, Iterator
+from dataclasses import dataclass
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
 
 
 @contextlib.contextmanager
@@ -72,6 +79,11 @@ OBSERVATION_LAYOUT: dict[str, slice] = {
     "hand_position": slice(29, 32),  # live; the original's was a constant
     "goal_speed": slice(32, 33),  # degrees per physics step, signed
 }
+
+#: A typical size of each observation entry, in layout order: positions ~10, speeds ~20, turn
+#: rates ~5, quaternions and the goal speed ~1. Divided by it, a network's inputs are of about unit
+#: size, which it learns from much faster than from raw speeds of 50.
+OBSERVATION_SCALE = np.array([10, 10, 10, 1, 1, 1, 1, 5, 5, 5, 20, 20, 20] * 2 + [10] * 6 + [1], dtype=np.float32)
 
 #: Meaning of the four action entries of an arm, each in [-1, 1] and scaled by `MAX_TORQUE`.
 ACTION_LAYOUT = ("shoulder axis 1 (x)", "shoulder axis 2 (y)", "elbow axis 1 (x)", "elbow axis 2 (y)")
@@ -555,6 +567,768 @@ def _best_time(fn: Callable[[], None], repeats: int) -> float:
         fn()
         best = min(best, time.perf_counter() - start)
     return best
+
+
+# ---------------------------------------------------------------------------
+# 2. The replay buffer
+# ---------------------------------------------------------------------------
+
+
+class Batch(NamedTuple):
+    """A minibatch of transitions, float32 tensors with the batch axis first.
+
+    obs (B, 33), actions (B, 4), rewards (B,), next_obs (B, 33), terminated (B,) in {0.0, 1.0}.
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor
+
+
+class ReplayBuffer:
+    """A fixed-size ring buffer of transitions, preallocated as NumPy arrays.
+
+    `add` stores one transition per arm (the leading axis is the arms); once full, each new
+    transition overwrites the oldest. `sample` draws a minibatch uniformly, with replacement,
+    from the buffer's own generator. Sampling uncorrelated old and new experience is what lets a
+    neural network learn from it: consecutive steps of one arm are nearly the same.
+    """
+
+    def __init__(self, capacity: int, obs_size: int, action_size: int, seed: int | None = None) -> None:
+        for name, value in (("capacity", capacity), ("obs_size", obs_size), ("action_size", action_size)):
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        self.capacity = int(capacity)
+        self.obs = np.zeros((capacity, obs_size), dtype=np.float32)
+        self.actions = np.zeros((capacity, action_size), dtype=np.float32)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.next_obs = np.zeros((capacity, obs_size), dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=np.float32)
+        self._next = 0  # where the next transition goes
+        self._size = 0
+        self._rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, obs, actions, rewards, next_obs, terminated) -> None:
+        """Store one transition per arm: obs (n, 33), actions (n, 4), rewards (n,), next_obs (n, 33),
+        terminated (n,).
+
+        Only `terminated` stops bootstrapping. An episode cut by the time limit is truncated, not
+        terminated: store `terminated=False` there, or the critic learns that the world ends.
+        """
+        obs, next_obs = np.asarray(obs, dtype=np.float32), np.asarray(next_obs, dtype=np.float32)
+        arms = obs.shape[0] if obs.ndim == 2 else -1
+        expected = {"obs": (arms, self.obs.shape[1]), "actions": (arms, self.actions.shape[1]),
+                    "rewards": (arms,), "next_obs": (arms, self.obs.shape[1]), "terminated": (arms,)}
+        given = {"obs": obs, "actions": np.asarray(actions, dtype=np.float32),
+                 "rewards": np.asarray(rewards, dtype=np.float32), "next_obs": next_obs,
+                 "terminated": np.asarray(terminated, dtype=np.float32)}
+        for name, array in given.items():
+            if arms < 1 or array.shape != expected[name]:
+                raise ValueError(f"{name} must have shape {expected[name]} (one row per arm), got {array.shape}")
+        index = (self._next + np.arange(arms)) % self.capacity
+        for name, array in given.items():
+            getattr(self, name)[index] = array
+        self._next = (self._next + arms) % self.capacity
+        self._size = min(self._size + arms, self.capacity)
+
+    def sample(self, batch_size: int) -> Batch:
+        """`batch_size` transitions drawn uniformly with replacement, as a `Batch` of tensors."""
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        if batch_size > self._size:
+            raise ValueError(f"cannot sample {batch_size} transitions: the buffer holds {self._size}")
+        index = self._rng.integers(0, self._size, batch_size)
+        return Batch(*(torch.from_numpy(array[index]) for array in
+                       (self.obs, self.actions, self.rewards, self.next_obs, self.terminated)))
+
+
+def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
+    """Run an exercise's checks in order; each returns None when right, else what is wrong.
+
+    Raises AssertionError on the first wrong answer, saying in words what is wrong; prints one
+    line when everything is right.
+    """
+    for what, check in checks:
+        try:
+            problem = check()
+        except AssertionError:
+            raise
+        except Exception as exc:  # the learner's code crashed: say where, in their words
+            problem = f"it raised {type(exc).__name__}: {exc}"
+        if problem:
+            raise AssertionError(f"{name}: {what}: {problem}")
+    print(f"{name}: all {len(checks)} checks passed")
+
+
+def check_replay_buffer(buffer_class: type) -> None:
+    """Check a learner's ring buffer class against `ReplayBuffer`'s behaviour.
+
+    `buffer_class(capacity, obs_size, action_size, seed)` must offer `add(obs, actions, rewards,
+    next_obs, terminated)` for a batch of arms, `sample(batch_size)` returning a Batch of float32
+    tensors, and `len()`. Raises AssertionError saying what is wrong.
+    """
+    def filled(capacity: int, count: int, seed: int = 0):
+        buffer = buffer_class(capacity, 3, 2, seed)
+        for start in range(0, count, 20):
+            ids = np.arange(start, start + 20, dtype=np.float32)
+            buffer.add(np.repeat(ids[:, None], 3, 1), np.repeat(ids[:, None], 2, 1), ids,
+                       np.repeat(ids[:, None], 3, 1) + 0.5, np.zeros(20))
+        return buffer
+
+    def counts() -> str | None:
+        buffer = filled(100, 40)
+        if len(buffer) != 40:
+            return f"after adding 2 x 20 arms to an empty buffer, len() is {len(buffer)}, expected 40"
+        return None
+
+    def wraps() -> str | None:
+        buffer = filled(50, 80)
+        if len(buffer) != 50:
+            return f"after 80 transitions into a buffer of capacity 50, len() is {len(buffer)}, expected 50"
+        seen = set()
+        for _ in range(20):
+            seen.update(np.asarray(buffer.sample(50).rewards).astype(int).tolist())
+        if min(seen) < 30:
+            return (f"transition {min(seen)} was sampled, but only the newest 50 (30 to 79) should be left:"
+                    " a full buffer must overwrite its oldest entries")
+        if len(seen) < 40:
+            return f"sampling 1000 times from 50 stored transitions found only {len(seen)} different ones"
+        return None
+
+    def batch_shape() -> str | None:
+        batch = filled(100, 100).sample(32)
+        for name, shape in (("obs", (32, 3)), ("actions", (32, 2)), ("rewards", (32,)),
+                            ("next_obs", (32, 3)), ("terminated", (32,))):
+            value = getattr(batch, name, None)
+            if not isinstance(value, torch.Tensor):
+                return f"sample(32).{name} should be a torch tensor, got {type(value).__name__}"
+            if tuple(value.shape) != shape or value.dtype != torch.float32:
+                return f"sample(32).{name} should be float32 of shape {shape}, got {value.dtype} {tuple(value.shape)}"
+        if not torch.equal(batch.obs[:, 0], batch.rewards) or not torch.equal(batch.next_obs[:, 0], batch.rewards + 0.5):
+            return "the fields of one sampled row come from different transitions: use one index for all"
+        return None
+
+    def too_many() -> str | None:
+        try:
+            filled(100, 20).sample(21)
+        except ValueError:
+            return None
+        return "sample(21) from a buffer holding 20 should raise ValueError"
+
+    def seeded() -> str | None:
+        a, b = filled(100, 100, seed=7).sample(16), filled(100, 100, seed=7).sample(16)
+        if not torch.equal(a.rewards, b.rewards):
+            return "two buffers with the same seed sampled differently: draw from np.random.default_rng(seed)"
+        return None
+
+    _exercise("check_replay_buffer", [("counting", counts), ("wrapping around", wraps),
+                                      ("the sampled batch", batch_shape), ("sampling too many", too_many),
+                                      ("seeding", seeded)])
+
+
+# ---------------------------------------------------------------------------
+# 3. Exploration noise
+# ---------------------------------------------------------------------------
+
+
+class OUNoise:
+    """Ornstein-Uhlenbeck noise: x <- x + theta * (mu - x) + sigma * N(0, 1), per entry of `shape`.
+
+    With `shape=(num_arms, 4)` every arm and every action gets its own independent process. The
+    process is pulled back toward `mu` (theta) and kicked by Gaussian increments (sigma), so
+    consecutive samples are correlated: an arm pushed one way keeps being pushed that way for a
+    while, which explores a heavy arm better than independent jitter.
+    Its stationary spread is sigma / sqrt(1 - (1 - theta)**2), about 1.9 * sigma at theta 0.15.
+    """
+
+    def __init__(self, shape: tuple[int, ...], mu: float = 0.0, theta: float = 0.15, sigma: float = 0.2,
+                 seed: int | None = None) -> None:
+        if not 0 < theta <= 1:
+            raise ValueError(f"theta must be in (0, 1], got {theta!r}")
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
+        self.shape = tuple(shape)
+        self.mu, self.theta, self.sigma = float(mu), float(theta), float(sigma)
+        self._rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start every process again at mu (at the start of an episode)."""
+        self.state = np.full(self.shape, self.mu)
+
+    def sample(self) -> np.ndarray:
+        """One step of every process; returns a copy of the new state, `shape`."""
+        # Gaussian increments: the course code's uniform [0, 1) draws made the noise drift positive.
+        self.state += self.theta * (self.mu - self.state) + self.sigma * self._rng.standard_normal(self.shape)
+        return self.state.copy()
+
+
+class GaussianNoise:
+    """Independent Gaussian noise N(0, sigma^2) per entry of `shape`, every sample afresh."""
+
+    def __init__(self, shape: tuple[int, ...], sigma: float = 0.2, seed: int | None = None) -> None:
+        if not sigma >= 0:
+            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
+        self.shape, self.sigma = tuple(shape), float(sigma)
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        """Nothing to reset: the samples carry no memory."""
+
+    def sample(self) -> np.ndarray:
+        return self.sigma * self._rng.standard_normal(self.shape)
+
+
+def check_ou_step(ou_step: Callable) -> None:
+    """Check a learner's `ou_step(state, mu, theta, sigma, rng) -> new_state`, one OU step.
+
+    new_state = state + theta * (mu - state) + sigma * standard normal noise of state's shape,
+    drawn from `rng`. Raises AssertionError saying what is wrong.
+    """
+    def pull() -> str | None:
+        state = np.array([[1.0, -2.0], [0.5, 0.0]])
+        got = np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.0, np.random.default_rng(0)))
+        want = state + 0.15 * (0.0 - state)
+        if got.shape != state.shape:
+            return f"the new state has shape {got.shape}, expected the state's shape {state.shape}"
+        if not np.allclose(got, want):
+            return (f"with sigma = 0 (no noise) the step from {state.tolist()} should be {want.tolist()}, got"
+                    f" {np.round(got, 3).tolist()}: the pull is theta * (mu - state), the noise is scaled by sigma")
+        return None
+
+    def toward_mu() -> str | None:
+        got = float(np.asarray(ou_step(np.array([0.0]), 2.0, 0.5, 0.0, np.random.default_rng(0)))[0])
+        return None if np.isclose(got, 1.0) else f"from 0 toward mu = 2 with theta 0.5 the state should be 1, got {got}"
+
+    def statistics() -> str | None:
+        rng = np.random.default_rng(1)
+        state = np.zeros((20, 4))
+        samples = []
+        for _ in range(3000):
+            state = np.asarray(ou_step(state, 0.0, 0.15, 0.2, rng), dtype=float)
+            samples.append(state.copy())
+        samples = np.array(samples[300:])
+        if abs(samples.mean()) > 0.05:
+            return (f"the noise drifts: its long-run mean is {samples.mean():.2f}, not 0. Uniform draws in [0, 1)"
+                    " (the course code's bug) do this; use rng.standard_normal")
+        spread, want = samples.std(), 0.2 / math.sqrt(1 - 0.85**2)
+        if not 0.85 * want < spread < 1.15 * want:
+            return f"the long-run spread is {spread:.3f}, expected about {want:.3f}: are the draws standard normal?"
+        corr = np.corrcoef(samples.reshape(len(samples), -1).T)[~np.eye(80, dtype=bool)]
+        if np.abs(corr).max() > 0.3:
+            return "different arms or actions move together: draw an independent number for every entry"
+        return None
+
+    _exercise("check_ou_step", [("the pull toward mu", pull), ("a mu other than 0", toward_mu),
+                                ("the noise", statistics)])
+
+
+# ---------------------------------------------------------------------------
+# 4. The actor and the critic
+# ---------------------------------------------------------------------------
+
+
+def _linear(fan_in: int, fan_out: int, bound: float | None, generator: torch.Generator) -> nn.Linear:
+    """A linear layer initialised as in the DDPG paper: weights and biases uniform in +-bound,
+    where bound defaults to 1/sqrt(fan_in), fan_in being the layer's number of inputs."""
+    layer = torch.nn.utils.skip_init(nn.Linear, fan_in, fan_out)  # no draw from the global generator
+    bound = 1.0 / math.sqrt(fan_in) if bound is None else bound
+    with torch.no_grad():
+        layer.weight.uniform_(-bound, bound, generator=generator)
+        layer.bias.uniform_(-bound, bound, generator=generator)
+    return layer
+
+
+def _generator(seed: int | None) -> torch.Generator:
+    generator = torch.Generator()
+    generator.manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+    return generator
+
+
+def _obs_scale(obs_scale, obs_size: int) -> torch.Tensor:
+    """The divisor of a network's inputs: ones, or a positive array of obs_size entries."""
+    if obs_scale is None:
+        return torch.ones(obs_size)
+    scale = torch.as_tensor(np.asarray(obs_scale, dtype=np.float32))
+    if scale.shape != (obs_size,) or not bool((scale > 0).all()):
+        raise ValueError(f"obs_scale must hold {obs_size} positive numbers, got shape {tuple(scale.shape)}")
+    return scale
+
+
+def _check_hidden(hidden) -> tuple[int, ...]:
+    hidden = tuple(hidden)
+    if not hidden or not all(isinstance(h, (int, np.integer)) and h >= 1 for h in hidden):
+        raise ValueError(f"hidden must be a non-empty sequence of positive layer sizes, got {hidden!r}")
+    return hidden
+
+
+class Actor(nn.Module):
+    """The policy mu(s): observations (B, obs_size) -> actions (B, action_size) in [-1, 1].
+
+    obs / obs_scale -> [Linear -> (BatchNorm) -> ReLU] per hidden size -> Linear -> tanh. The last
+    layer starts uniform in +-3e-3, so the first actions are near 0 and the tanh is not saturated.
+    """
+
+    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (256, 256),
+                 batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
+        super().__init__()
+        hidden = _check_hidden(hidden)
+        generator = _generator(seed)
+        self.register_buffer("obs_scale", _obs_scale(obs_scale, obs_size))
+        self.hidden = nn.ModuleList(_linear(i, o, None, generator) for i, o in zip((obs_size, *hidden), hidden))
+        self.norms = nn.ModuleList(nn.BatchNorm1d(h) for h in hidden) if batch_norm else None
+        self.out = _linear(hidden[-1], action_size, 3e-3, generator)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs / self.obs_scale
+        for i, layer in enumerate(self.hidden):
+            x = F.linear(x, layer.weight, layer.bias)  # F.linear: less overhead than calling the module
+            if self.norms is not None:
+                x = self.norms[i](x)
+            x = F.relu(x)
+        return torch.tanh(F.linear(x, self.out.weight, self.out.bias))
+
+
+class Critic(nn.Module):
+    """The action value Q(s, a): obs (B, obs_size), actions (B, action_size) -> (B, 1).
+
+    As in the DDPG paper the action joins after the first layer: obs / obs_scale -> Linear ->
+    (BatchNorm) -> ReLU, then [that, action] -> [Linear -> ReLU] per further hidden size -> Linear.
+    """
+
+    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (256, 256),
+                 batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
+        super().__init__()
+        hidden = _check_hidden(hidden)
+        generator = _generator(seed)
+        self.register_buffer("obs_scale", _obs_scale(obs_scale, obs_size))
+        fan_ins = (obs_size, hidden[0] + action_size, *hidden[1:-1])
+        self.hidden = nn.ModuleList(_linear(i, o, None, generator) for i, o in zip(fan_ins, hidden))
+        self.norm = nn.BatchNorm1d(hidden[0]) if batch_norm else None
+        self.out = _linear(hidden[-1] + (action_size if len(hidden) == 1 else 0), 1, 3e-3, generator)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        first, *rest = self.hidden
+        x = F.linear(obs / self.obs_scale, first.weight, first.bias)
+        if self.norm is not None:
+            x = self.norm(x)
+        x = torch.cat([F.relu(x), actions], dim=1)  # the action joins here
+        for layer in rest:
+            x = F.relu(F.linear(x, layer.weight, layer.bias))
+        return F.linear(x, self.out.weight, self.out.bias)
+
+
+def td_target(rewards: torch.Tensor, next_q: torch.Tensor, terminated: torch.Tensor, gamma: float) -> torch.Tensor:
+    """The critic's target y = r + gamma * (1 - terminated) * Q'(s', mu'(s')), every tensor (B,).
+
+    A truncated (time-limited) transition has terminated = 0, so it still bootstraps.
+    """
+    return rewards + gamma * (1.0 - terminated) * next_q
+
+
+def check_td_target(fn: Callable) -> None:
+    """Check a learner's `fn(rewards, next_q, terminated, gamma) -> target` against `td_target`.
+
+    Raises AssertionError saying what is wrong.
+    """
+    r, q = torch.tensor([1.0, 0.5, 0.0, 2.0]), torch.tensor([10.0, -4.0, 3.0, 1.0])
+
+    def case(terminated: list[float], gamma: float, meaning: str) -> Callable[[], str | None]:
+        def check() -> str | None:
+            done = torch.tensor(terminated)
+            got = torch.as_tensor(fn(r.clone(), q.clone(), done.clone(), gamma), dtype=torch.float32)
+            want = td_target(r, q, done, gamma)
+            if tuple(got.shape) != (4,):
+                return f"the target should have shape (4,) like the rewards, got {tuple(got.shape)}"
+            if torch.allclose(got, want):
+                return None
+            if torch.allclose(got, r + gamma * q):
+                return f"{meaning}: a terminated transition must not bootstrap: its target is the reward alone"
+            if torch.allclose(got, r + gamma * done * q):
+                return f"{meaning}: bootstrapping is switched the wrong way: multiply by (1 - terminated)"
+            if torch.allclose(got, r + (1 - done) * q):
+                return f"{meaning}: the next value must be discounted by gamma"
+            return f"{meaning}: expected {want.tolist()}, got {got.tolist()}"
+        return check
+
+    _exercise("check_td_target", [
+        ("no terminal states", case([0, 0, 0, 0], 0.9, "with nothing terminated")),
+        ("terminal states", case([1, 0, 1, 0], 0.9, "with transitions 0 and 2 terminated")),
+        ("another gamma", case([0, 1, 0, 0], 0.5, "with gamma 0.5")),
+    ])
+
+
+# ---------------------------------------------------------------------------
+# 5. Target networks and soft updates
+# ---------------------------------------------------------------------------
+
+
+def soft_update(local: nn.Module, target: nn.Module, tau: float) -> None:
+    """theta_target <- tau * theta_local + (1 - tau) * theta_target, in place, without gradients.
+
+    Floating-point buffers (batch-norm running statistics) are averaged the same way; the target
+    follows the local network with a lag of about 1 / tau updates.
+    """
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"tau must be in [0, 1], got {tau!r}")
+    with torch.no_grad():
+        pairs = [(t, l) for t, l in zip(_state_tensors(target), _state_tensors(local))]
+        floats = [(t, l) for t, l in pairs if t.is_floating_point()]
+        if floats:
+            torch._foreach_lerp_([t for t, _ in floats], [l for _, l in floats], tau)
+        for t, l in pairs:
+            if not t.is_floating_point():
+                t.copy_(l)  # counters such as num_batches_tracked
+
+
+def hard_update(local: nn.Module, target: nn.Module) -> None:
+    """theta_target <- theta_local: make the target an exact copy (soft_update with tau = 1)."""
+    soft_update(local, target, 1.0)
+
+
+def _state_tensors(module: nn.Module) -> list[torch.Tensor]:
+    return [*module.parameters(), *module.buffers()]
+
+
+def check_soft_update(fn: Callable) -> None:
+    """Check a learner's `fn(local, target, tau)` against `soft_update`.
+
+    It must move every target parameter to tau * local + (1 - tau) * target, in place, without
+    touching the local network and without recording gradients. Raises AssertionError saying what
+    is wrong.
+    """
+    def nets() -> tuple[nn.Module, nn.Module]:
+        return Actor(5, 2, hidden=(4,), seed=0), Actor(5, 2, hidden=(4,), seed=1)
+
+    def formula(tau: float) -> Callable[[], str | None]:
+        def check() -> str | None:
+            local, target = nets()
+            before = [p.detach().clone() for p in target.parameters()]
+            local_before = [p.detach().clone() for p in local.parameters()]
+            try:
+                fn(local, target, tau)
+            except RuntimeError as exc:
+                if "in-place" in str(exc):
+                    return "an in-place change of a parameter needs `with torch.no_grad():` around it"
+                raise
+            if any(not torch.equal(p, b) for p, b in zip(local.parameters(), local_before)):
+                return "the local network changed: only the target should move (are local and target swapped?)"
+            for p, b, l in zip(target.parameters(), before, local.parameters()):
+                want = tau * l + (1 - tau) * b
+                if torch.allclose(p, (1 - tau) * l + tau * b) and not torch.allclose(p, want):
+                    return f"with tau = {tau} the target moved {1 - tau:g} of the way: tau weighs the local network"
+                if not torch.allclose(p, want):
+                    return f"with tau = {tau} a target parameter should be tau * local + (1 - tau) * target"
+            return None
+        return check
+
+    def in_place() -> str | None:
+        local, target = nets()
+        params = list(target.parameters())
+        fn(local, target, 0.5)
+        if any(a is not b for a, b in zip(params, target.parameters())):
+            return "the target's parameters were replaced by new tensors: update them in place (p.copy_ or p.lerp_)"
+        if any(p.grad_fn is not None or not p.requires_grad for p in target.parameters()):
+            return "the target's parameters now carry autograd history: do the update inside torch.no_grad()"
+        return None
+
+    _exercise("check_soft_update", [("tau = 0.1", formula(0.1)), ("tau = 1 (a copy)", formula(1.0)),
+                                    ("tau = 0 (no change)", formula(0.0)), ("in place, no gradients", in_place)])
+
+
+# ---------------------------------------------------------------------------
+# 6. The DDPG agent
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class DDPGConfig:
+    """Everything that sets how a DDPGAgent learns. `help(DDPGConfig)` lists each field."""
+
+    buffer_size: int = 1_000_000
+    """Transitions the replay buffer keeps; the oldest are overwritten first."""
+    batch_size: int = 256
+    """Transitions per learning update."""
+    gamma: float = 0.99
+    """Discount of future reward per step, in [0, 1]: 0.99 looks about 100 steps (8 s) ahead."""
+    tau: float = 5e-3
+    """Polyak weight of the soft update: target <- tau * local + (1 - tau) * target, in (0, 1]."""
+    lr_actor: float = 1e-3
+    """Adam learning rate of the actor."""
+    lr_critic: float = 1e-3
+    """Adam learning rate of the critic."""
+    weight_decay: float = 0.0
+    """L2 weight decay of the critic's optimiser (the DDPG paper used 1e-2)."""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the actor."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the critic; the action joins after the first."""
+    batch_norm: bool = False
+    """Batch normalisation after the first layer of both networks (and every hidden layer of the actor)."""
+    noise: str = "ou"
+    """Exploration noise: 'ou' (Ornstein-Uhlenbeck) or 'gaussian'."""
+    noise_sigma: float = 0.2
+    """Scale of the noise's Gaussian draws at the first episode."""
+    noise_theta: float = 0.15
+    """Pull of the OU process back toward 0, per step, in (0, 1]."""
+    noise_decay: float = 1.0
+    """Factor on noise_sigma per episode, in (0, 1]: sigma at episode e is noise_sigma * noise_decay**e."""
+    noise_sigma_min: float = 0.0
+    """Floor under the decayed noise scale."""
+    n_step: int = 1
+    """Rewards summed before bootstrapping (n-step returns, seeds/003); 1 is plain DDPG."""
+    learn_every: int = 1
+    """Environment steps between learning phases."""
+    learn_times: int = 1
+    """Learning updates per learning phase (seeds/004 used 10 every 20 steps)."""
+    grad_clip: float | None = 1.0
+    """Largest L2 norm of the critic's gradient per update; None for no clipping."""
+    warmup_steps: int = 0
+    """Environment steps at the start with uniform random actions and no learning."""
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, field: str, allowed: str) -> None:
+            if not ok:
+                raise ValueError(f"DDPGConfig.{field} must be {allowed}, got {getattr(self, field)!r}")
+
+        def positive_int(field: str) -> None:
+            value = getattr(self, field)
+            need(isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1,
+                 field, "a positive integer")
+
+        for field in ("buffer_size", "batch_size", "n_step", "learn_every", "learn_times"):
+            positive_int(field)
+        need(isinstance(self.warmup_steps, (int, np.integer)) and self.warmup_steps >= 0, "warmup_steps",
+             "an integer >= 0")
+        need(0.0 <= self.gamma <= 1.0, "gamma", "in [0, 1]")
+        need(0.0 < self.tau <= 1.0, "tau", "in (0, 1]")
+        for field in ("lr_actor", "lr_critic"):
+            need(getattr(self, field) > 0, field, "> 0")
+        need(self.weight_decay >= 0, "weight_decay", ">= 0")
+        for field in ("actor_hidden", "critic_hidden"):
+            value = getattr(self, field)
+            need(isinstance(value, (tuple, list)) and len(value) > 0
+                 and all(isinstance(h, (int, np.integer)) and h >= 1 for h in value), field,
+                 "a non-empty tuple of positive layer sizes")
+            setattr(self, field, tuple(int(h) for h in value))
+        need(self.noise in ("ou", "gaussian"), "noise", "'ou' or 'gaussian'")
+        need(self.noise_sigma >= 0, "noise_sigma", ">= 0")
+        need(0.0 < self.noise_theta <= 1.0, "noise_theta", "in (0, 1]")
+        need(0.0 < self.noise_decay <= 1.0, "noise_decay", "in (0, 1]")
+        need(self.noise_sigma_min >= 0, "noise_sigma_min", ">= 0")
+        need(self.grad_clip is None or self.grad_clip > 0, "grad_clip", "None or > 0")
+
+
+class DDPGAgent:
+    """Deep Deterministic Policy Gradient for many arms that share one actor, one critic and one buffer.
+
+    `obs_scale` (for the Reacher, OBSERVATION_SCALE) divides the networks' inputs.
+    act(obs (n, 33)) -> actions (n, 4) in [-1, 1], all arms in one forward pass;
+    step(obs, actions, rewards, next_obs, terminated) stores the n transitions and learns on the
+    configured schedule; learn(batch) is one update of the critic, the actor and both targets.
+    """
+
+    def __init__(self, obs_size: int, action_size: int, num_arms: int, config: DDPGConfig | None = None,
+                 seed: int | None = None, obs_scale=None) -> None:
+        self.config = config = DDPGConfig() if config is None else config
+        self.obs_size, self.action_size, self.num_arms = obs_size, action_size, num_arms
+        # Every random draw comes from a generator of this agent's, each seeded from `seed`.
+        seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(5)]
+        nets = dict(batch_norm=config.batch_norm, obs_scale=obs_scale)
+        self.actor_local = Actor(obs_size, action_size, config.actor_hidden, seed=seeds[0], **nets)
+        self.actor_target = Actor(obs_size, action_size, config.actor_hidden, seed=seeds[0], **nets)
+        self.critic_local = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[1], **nets)
+        self.critic_target = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[1], **nets)
+        hard_update(self.actor_local, self.actor_target)
+        hard_update(self.critic_local, self.critic_target)
+        # fused: one kernel per step for all parameters instead of a loop over them
+        self.actor_optimizer = torch.optim.Adam(self.actor_local.parameters(), lr=config.lr_actor, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic_local.parameters(), lr=config.lr_critic,
+                                                 weight_decay=config.weight_decay, fused=True)
+        self._actor_params = list(self.actor_local.parameters())
+        self.buffer = ReplayBuffer(config.buffer_size, obs_size, action_size, seed=seeds[2])
+        shape = (num_arms, action_size)
+        if config.noise == "ou":
+            self.noise = OUNoise(shape, theta=config.noise_theta, sigma=config.noise_sigma, seed=seeds[3])
+        else:
+            self.noise = GaussianNoise(shape, sigma=config.noise_sigma, seed=seeds[3])
+        self._warmup_rng = np.random.default_rng(seeds[4])
+        self._recent: collections.deque = collections.deque(maxlen=config.n_step)  # for n-step returns
+        self.steps = 0  # environment steps seen by `step`
+        self.updates = 0  # learning updates done
+        self.episodes = 0  # calls of `reset`
+
+    def reset(self) -> None:
+        """Start an episode: restart the noise process at its mean and set its decayed scale."""
+        c = self.config
+        self.noise.sigma = max(c.noise_sigma_min, c.noise_sigma * c.noise_decay ** self.episodes)
+        self.noise.reset()
+        self._recent.clear()  # n-step windows do not reach across episodes
+        self.episodes += 1
+
+    def act(self, obs, explore: bool = True) -> np.ndarray:
+        """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_size:
+            raise ValueError(f"obs must have shape (arms, {self.obs_size}), got {obs.shape}")
+        if explore and obs.shape[0] != self.num_arms:
+            raise ValueError(f"exploring needs one row per arm, ({self.num_arms}, {self.obs_size}); got {obs.shape}")
+        if explore and self.steps < self.config.warmup_steps:
+            return self._warmup_rng.uniform(-1.0, 1.0, (self.num_arms, self.action_size)).astype(np.float32)
+        if self.config.batch_norm:
+            self.actor_local.eval()  # batch norm uses its running statistics when acting
+        with torch.no_grad():
+            actions = self.actor_local(torch.from_numpy(obs)).numpy()
+        if self.config.batch_norm:
+            self.actor_local.train()
+        if explore:
+            actions = actions + self.noise.sample()
+        return np.clip(actions, -1.0, 1.0).astype(np.float32)
+
+    def step(self, obs, actions, rewards, next_obs, terminated) -> dict[str, float] | None:
+        """Store one transition per arm; learn when the schedule says. Returns the last losses, if any.
+
+        With n_step = n the stored transition is (s_t, a_t, r_t + ... + gamma^(n-1) r_(t+n-1),
+        s_(t+n), terminated within the n steps), once n steps have been seen; the last n - 1 steps
+        of an episode are not stored.
+        """
+        c = self.config
+        self._recent.append((obs, actions, np.asarray(rewards, dtype=np.float64), np.asarray(terminated, dtype=bool)))
+        if len(self._recent) == c.n_step:
+            first_obs, first_actions = self._recent[0][:2]
+            ret, alive = np.zeros_like(self._recent[0][2]), np.ones_like(self._recent[0][3])
+            for k, (_, _, reward, done) in enumerate(self._recent):
+                ret += alive * c.gamma**k * reward  # nothing counts after an arm's terminal step
+                alive &= ~done
+            self.buffer.add(first_obs, first_actions, ret, next_obs, ~alive)
+        self.steps += 1
+        if self.steps <= c.warmup_steps or len(self.buffer) < c.batch_size or self.steps % c.learn_every:
+            return None
+        losses = None
+        for _ in range(c.learn_times):
+            losses = self.learn(self.buffer.sample(c.batch_size))
+        return losses
+
+    def learn(self, batch: Batch) -> dict[str, float]:
+        """One DDPG update from a minibatch; returns {'critic_loss': ..., 'actor_loss': ...}.
+
+        critic: minimise (Q(s, a) - y)^2 with y = r + gamma^n * (1 - terminated) * Q'(s', mu'(s'))
+        actor:  maximise Q(s, mu(s)), the deterministic policy gradient
+        then soft-update both targets toward their local networks.
+        """
+        c = self.config
+        obs, actions, rewards, next_obs, terminated = batch
+        with torch.no_grad():
+            next_q = self.critic_target(next_obs, self.actor_target(next_obs)).squeeze(1)
+            # Only a real terminal state stops bootstrapping; the time limit does not.
+            target = td_target(rewards, next_q, terminated, c.gamma**c.n_step)
+        q = self.critic_local(obs, actions).squeeze(1)
+        critic_loss = F.mse_loss(q, target)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        if c.grad_clip is not None:
+            nn.utils.clip_grad_norm_(self.critic_local.parameters(), c.grad_clip, foreach=True)
+        self.critic_optimizer.step()
+
+        actor_loss = -self.critic_local(obs, self.actor_local(obs)).mean()
+        # Gradients for the actor's parameters only: the critic is not being trained here.
+        actor_params = self._actor_params
+        for param, grad in zip(actor_params, torch.autograd.grad(actor_loss, actor_params)):
+            param.grad = grad
+        self.actor_optimizer.step()
+
+        soft_update(self.critic_local, self.critic_target, c.tau)
+        soft_update(self.actor_local, self.actor_target, c.tau)
+        self.updates += 1
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item()}
+
+    # -- checkpoints ---------------------------------------------------------------------------
+
+    _FORMAT = "reacher_lib.DDPGAgent/1"
+
+    def state_dict(self) -> dict:
+        """Networks, optimisers, noise and counters: everything but the replay buffer."""
+        return {
+            "format": self._FORMAT,
+            "sizes": [self.obs_size, self.action_size, self.num_arms],
+            "config": dataclasses.asdict(self.config),
+            "actor_local": self.actor_local.state_dict(), "actor_target": self.actor_target.state_dict(),
+            "critic_local": self.critic_local.state_dict(), "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "noise_state": torch.as_tensor(getattr(self.noise, "state", np.zeros(0))),
+            "counters": [self.steps, self.updates, self.episodes],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if not isinstance(state, dict) or state.get("format") != self._FORMAT:
+            raise ValueError("not a reacher_lib DDPGAgent checkpoint")
+        sizes = [self.obs_size, self.action_size, self.num_arms]
+        if list(state["sizes"]) != sizes:
+            raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
+                             f" this agent has {tuple(sizes)}")
+        try:
+            for name in ("actor_local", "actor_target", "critic_local", "critic_target"):
+                getattr(self, name).load_state_dict(state[name])
+        except RuntimeError as exc:  # torch names the tensors whose shapes differ
+            first = str(exc).splitlines()
+            raise ValueError("the checkpoint's network shapes do not match this agent's: "
+                             + " ".join(line.strip() for line in first[1:3])) from None
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        if hasattr(self.noise, "state") and state["noise_state"].shape == self.noise.state.shape:
+            self.noise.state = state["noise_state"].numpy().copy()
+        self.steps, self.updates, self.episodes = (int(v) for v in state["counters"])
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write a checkpoint atomically: to a temporary file first, then renamed over `path`."""
+        _atomic_torch_save(self.state_dict(), path)
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Load a checkpoint written by `save` (tensors only: loading cannot run code)."""
+        self.load_state_dict(_load_checkpoint(path))
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, seed: int | None = None) -> "DDPGAgent":
+        """A new agent with the sizes and config stored in the checkpoint at `path`, loaded from it."""
+        state = _load_checkpoint(path)
+        if not isinstance(state, dict) or state.get("format") != cls._FORMAT:
+            raise ValueError(f"{path} is not a reacher_lib DDPGAgent checkpoint")
+        obs_size, action_size, num_arms = state["sizes"]
+        agent = cls(obs_size, action_size, num_arms, DDPGConfig(**state["config"]), seed=seed)
+        agent.load_state_dict(state)
+        return agent
+
+
+def _atomic_torch_save(obj, path: str | os.PathLike) -> None:
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+        os.replace(tmp, path)  # a crash before this line leaves the old file whole
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _load_checkpoint(path: str | os.PathLike) -> dict:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # not a torch file, or it holds objects beyond tensors and plain data
+        raise ValueError(f"{path} is not a reacher_lib checkpoint ({type(exc).__name__})") from None
+    if not isinstance(state, dict) or "format" not in state:
+        raise ValueError(f"{path} is not a reacher_lib checkpoint")
+    return state
 
 
 # ---------------------------------------------------------------------------

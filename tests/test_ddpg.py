@@ -1,0 +1,337 @@
+"""The DDPG building blocks: replay buffer, noise, networks, soft updates, config and agent."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import reacher_lib as rl
+
+
+def transitions(arms, start=0, obs_size=3, action_size=2):
+    """Transitions whose every entry is its global index, so tests can see which ones were kept."""
+    ids = np.arange(start, start + arms, dtype=np.float32)
+    return (np.repeat(ids[:, None], obs_size, 1), np.repeat(ids[:, None], action_size, 1), ids,
+            np.repeat(ids[:, None], obs_size, 1) + 0.5, np.zeros(arms))
+
+
+# -- replay buffer -----------------------------------------------------------------------------
+
+
+def test_buffer_stores_a_batch_of_arms_per_add():
+    buffer = rl.ReplayBuffer(100, 3, 2, seed=0)
+    buffer.add(*transitions(20))
+    buffer.add(*transitions(20, start=20))
+    assert len(buffer) == 40
+    np.testing.assert_array_equal(buffer.rewards[:40], np.arange(40))
+
+
+def test_buffer_wraps_around_and_keeps_the_newest():
+    buffer = rl.ReplayBuffer(50, 3, 2, seed=0)
+    for k in range(4):  # 80 transitions into 50 places
+        buffer.add(*transitions(20, start=20 * k))
+    assert len(buffer) == 50
+    assert sorted(buffer.rewards.tolist()) == list(range(30, 80))
+    batch = buffer.sample(50)
+    assert batch.rewards.min() >= 30  # nothing older survives
+
+
+def test_buffer_samples_float32_tensors_of_stored_transitions():
+    buffer = rl.ReplayBuffer(100, 3, 2, seed=0)
+    buffer.add(*transitions(80))
+    batch = buffer.sample(64)
+    assert isinstance(batch, rl.Batch)
+    shapes = {"obs": (64, 3), "actions": (64, 2), "rewards": (64,), "next_obs": (64, 3), "terminated": (64,)}
+    for name, shape in shapes.items():
+        tensor = getattr(batch, name)
+        assert isinstance(tensor, torch.Tensor) and tensor.dtype == torch.float32 and tuple(tensor.shape) == shape
+    # every row is one whole transition, not a mix of several
+    torch.testing.assert_close(batch.obs[:, 0], batch.rewards)
+    torch.testing.assert_close(batch.next_obs[:, 0], batch.rewards + 0.5)
+
+
+def test_buffer_keeps_the_terminated_flag_apart_from_truncation():
+    buffer = rl.ReplayBuffer(10, 3, 2, seed=0)
+    obs, actions, rewards, next_obs, _ = transitions(2)
+    buffer.add(obs, actions, rewards, next_obs, np.array([True, False]))
+    assert buffer.terminated[:2].tolist() == [1.0, 0.0]
+
+
+def test_buffer_sampling_is_seeded():
+    a, b = rl.ReplayBuffer(100, 3, 2, seed=1), rl.ReplayBuffer(100, 3, 2, seed=1)
+    for buffer in (a, b):
+        buffer.add(*transitions(50))
+    torch.testing.assert_close(a.sample(32).rewards, b.sample(32).rewards)
+
+
+def test_buffer_refuses_to_sample_more_than_it_holds():
+    buffer = rl.ReplayBuffer(100, 3, 2)
+    buffer.add(*transitions(5))
+    with pytest.raises(ValueError, match="holds 5"):
+        buffer.sample(6)
+
+
+def test_buffer_rejects_mismatched_shapes():
+    buffer = rl.ReplayBuffer(100, 3, 2)
+    obs, actions, rewards, next_obs, terminated = transitions(4)
+    with pytest.raises(ValueError, match="actions must have shape \\(4, 2\\)"):
+        buffer.add(obs, actions[:3], rewards, next_obs, terminated)
+    with pytest.raises(ValueError, match="obs"):
+        buffer.add(obs[:, :2], actions, rewards, next_obs, terminated)
+    assert len(buffer) == 0  # nothing half-written
+    with pytest.raises(ValueError, match="capacity"):
+        rl.ReplayBuffer(0, 3, 2)
+
+
+# -- noise -------------------------------------------------------------------------------------
+
+
+def test_ou_noise_has_mean_zero_and_the_stationary_spread():
+    noise = rl.OUNoise((20, 4), theta=0.15, sigma=0.2, seed=0)
+    samples = np.array([noise.sample() for _ in range(5000)])[500:]
+    assert abs(samples.mean()) < 0.05  # the course code's uniform draws drift to about +0.67 here
+    expected = 0.2 / np.sqrt(1 - 0.85**2)
+    assert samples.std() == pytest.approx(expected, rel=0.1)
+
+
+def test_ou_noise_is_independent_per_arm_and_action():
+    noise = rl.OUNoise((20, 4), seed=0)
+    samples = np.array([noise.sample() for _ in range(3000)]).reshape(3000, 80)
+    corr = np.corrcoef(samples.T)
+    off_diagonal = corr[~np.eye(80, dtype=bool)]
+    assert np.abs(off_diagonal).max() < 0.3
+    assert not np.allclose(samples[:, 0], samples[:, 4])  # arm 0 and arm 1 differ
+
+
+def test_ou_noise_is_correlated_in_time_and_gaussian_is_not():
+    ou_noise, gauss = rl.OUNoise((2000,), seed=1), rl.GaussianNoise((2000,), sigma=0.2, seed=1)
+    a, b = ou_noise.sample(), ou_noise.sample()
+    assert np.corrcoef(a, b)[0, 1] > 0.5
+    a, b = gauss.sample(), gauss.sample()
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.1
+    assert a.std() == pytest.approx(0.2, rel=0.1)
+
+
+def test_ou_noise_reset_and_seed():
+    a, b = rl.OUNoise((3, 4), seed=5), rl.OUNoise((3, 4), seed=5)
+    np.testing.assert_array_equal(a.sample(), b.sample())
+    a.reset()
+    np.testing.assert_array_equal(a.state, np.zeros((3, 4)))
+    with pytest.raises(ValueError, match="theta"):
+        rl.OUNoise((2,), theta=0)
+
+
+# -- networks ----------------------------------------------------------------------------------
+
+
+def test_actor_outputs_actions_in_range_and_starts_near_zero():
+    actor = rl.Actor(33, 4, hidden=(64, 32), seed=0)
+    out = actor(torch.randn(100, 33) * 10)
+    assert out.shape == (100, 4)
+    assert out.abs().max() <= 1.0
+    assert actor(torch.randn(100, 33)).abs().max() < 0.1  # final layer uniform +-3e-3
+
+
+def test_critic_joins_the_action_after_the_first_layer():
+    critic = rl.Critic(33, 4, hidden=(64, 32), seed=0)
+    assert critic(torch.randn(10, 33), torch.randn(10, 4)).shape == (10, 1)
+    first, second = critic.hidden
+    assert first.in_features == 33 and second.in_features == 64 + 4
+
+
+def test_initialisation_uses_the_fan_in():
+    actor = rl.Actor(33, 4, hidden=(400, 300), seed=0)
+    first, second = actor.hidden
+    # the course code used the layer's output size: bounds 1/sqrt(400) and 1/sqrt(300)
+    assert first.weight.abs().max().item() == pytest.approx(1 / np.sqrt(33), rel=0.02)
+    assert second.weight.abs().max().item() == pytest.approx(1 / np.sqrt(400), rel=0.02)
+    assert actor.out.weight.abs().max() <= 3e-3
+
+
+def test_networks_are_seeded_and_leave_the_global_generator_alone():
+    torch.manual_seed(0)
+    before = torch.random.get_rng_state()
+    a, b = rl.Actor(33, 4, seed=3), rl.Actor(33, 4, seed=3)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    for p, q in zip(a.parameters(), b.parameters()):
+        assert torch.equal(p, q)
+    c = rl.Actor(33, 4, seed=4)
+    assert not torch.equal(a.out.weight, c.out.weight)
+
+
+def test_batch_norm_option():
+    actor = rl.Actor(33, 4, hidden=(32, 32), batch_norm=True, seed=0)
+    critic = rl.Critic(33, 4, hidden=(32, 32), batch_norm=True, seed=0)
+    assert any(isinstance(m, torch.nn.BatchNorm1d) for m in actor.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm1d) for m in critic.modules())
+    assert critic(torch.randn(8, 33), actor(torch.randn(8, 33))).shape == (8, 1)
+
+
+# -- soft updates ------------------------------------------------------------------------------
+
+
+def test_soft_update_is_polyak_averaging_in_place():
+    local, target = rl.Actor(5, 2, hidden=(4,), seed=0), rl.Actor(5, 2, hidden=(4,), seed=1)
+    before = [p.clone() for p in target.parameters()]
+    local_before = [p.clone() for p in local.parameters()]
+    rl.soft_update(local=local, target=target, tau=0.1)
+    for t, b, l in zip(target.parameters(), before, local.parameters()):
+        torch.testing.assert_close(t, 0.1 * l + 0.9 * b)
+        assert t.grad_fn is None
+    for l, lb in zip(local.parameters(), local_before):
+        assert torch.equal(l, lb)  # the local network is untouched
+
+
+def test_hard_update_copies_and_soft_update_with_tau_zero_does_nothing():
+    local, target = rl.Critic(5, 2, hidden=(4, 3), seed=0), rl.Critic(5, 2, hidden=(4, 3), seed=1)
+    before = [p.clone() for p in target.parameters()]
+    rl.soft_update(local, target, 0.0)
+    assert all(torch.equal(a, b) for a, b in zip(target.parameters(), before))
+    rl.hard_update(local=local, target=target)
+    assert all(torch.equal(a, b) for a, b in zip(target.parameters(), local.parameters()))
+    with pytest.raises(ValueError, match="tau"):
+        rl.soft_update(local, target, 1.5)
+
+
+# -- config ------------------------------------------------------------------------------------
+
+
+def test_every_config_field_has_a_docstring():
+    import inspect
+    source = inspect.getsource(rl.DDPGConfig)
+    for field in dataclasses.fields(rl.DDPGConfig):
+        line = next(i for i, text in enumerate(source.splitlines()) if text.strip().startswith(field.name + ":"))
+        assert source.splitlines()[line + 1].strip().startswith('"""'), field.name
+
+
+@pytest.mark.parametrize("field, value", [("gamma", 1.5), ("tau", 0.0), ("batch_size", 0), ("lr_actor", -1e-3),
+                                          ("noise", "uniform"), ("learn_every", 2.5), ("actor_hidden", ()),
+                                          ("noise_decay", 0.0), ("grad_clip", 0.0), ("warmup_steps", -1)])
+def test_config_rejects_bad_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"DDPGConfig.{field}"):
+        rl.DDPGConfig(**{field: value})
+
+
+# -- agent -------------------------------------------------------------------------------------
+
+SMALL = dict(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=16, buffer_size=1000)
+
+
+def test_agent_acts_for_all_arms_within_range():
+    agent = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=0)
+    agent.reset()
+    obs = np.random.default_rng(0).normal(size=(20, 33)) * 10
+    for explore in (True, False):
+        actions = agent.act(obs, explore=explore)
+        assert actions.shape == (20, 4) and np.abs(actions).max() <= 1.0
+    with pytest.raises(ValueError, match="33"):
+        agent.act(np.zeros((20, 30)))
+
+
+def test_agent_noise_is_per_arm():
+    agent = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL, noise_sigma=0.3), seed=0)
+    agent.reset()
+    obs = np.zeros((20, 33))
+    actions = agent.act(obs) - agent.act(obs, explore=False)
+    assert len(np.unique(actions.round(6), axis=0)) == 20  # the course code gave all arms the same
+
+
+def test_agent_learns_on_schedule_after_warmup():
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL, learn_every=4, learn_times=3, warmup_steps=8), seed=0)
+    obs = np.zeros((2, 33))
+    for step in range(1, 25):
+        agent.step(obs, agent.act(obs), np.zeros(2), obs, np.zeros(2))
+        expected = 3 * len([s for s in range(9, step + 1) if s % 4 == 0])
+        assert agent.updates == expected
+
+
+def test_learn_returns_losses_and_moves_the_targets_by_tau():
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL, tau=0.25), seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        agent.step(rng.normal(size=(2, 33)), rng.uniform(-1, 1, (2, 4)), rng.random(2), rng.normal(size=(2, 33)),
+                   np.zeros(2))
+    target_before = [p.clone() for p in agent.critic_target.parameters()]
+    losses = agent.learn(agent.buffer.sample(16))
+    assert set(losses) == {"critic_loss", "actor_loss"} and all(np.isfinite(list(losses.values())))
+    for t, b, l in zip(agent.critic_target.parameters(), target_before, agent.critic_local.parameters()):
+        torch.testing.assert_close(t, 0.25 * l + 0.75 * b)
+
+
+def test_td_target_bootstraps_unless_terminated():
+    agent = rl.DDPGAgent(3, 1, 1, rl.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), batch_size=2,
+                                                gamma=0.9, lr_critic=1e-9, lr_actor=1e-9, grad_clip=None), seed=0)
+    obs = torch.zeros(2, 3)
+    batch = rl.Batch(obs, torch.zeros(2, 1), torch.tensor([1.0, 1.0]), obs + 1, torch.tensor([0.0, 1.0]))
+    next_q = agent.critic_target(batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1).detach()
+    q = agent.critic_local(batch.obs, batch.actions).squeeze(1).detach()
+    expected_target = torch.tensor([1.0 + 0.9 * next_q[0].item(), 1.0])
+    loss = agent.learn(batch)["critic_loss"]
+    assert loss == pytest.approx(((q - expected_target) ** 2).mean().item(), rel=1e-5)
+
+
+def test_agent_is_reproducible_from_its_seed():
+    def run(seed):
+        agent = rl.DDPGAgent(33, 4, 3, rl.DDPGConfig(**SMALL), seed=seed)
+        agent.reset()
+        rng = np.random.default_rng(0)
+        obs = rng.normal(size=(3, 33))
+        for _ in range(30):
+            actions = agent.act(obs)
+            agent.step(obs, actions, rng.random(3), obs, np.zeros(3))
+        return agent.act(obs)
+
+    np.testing.assert_array_equal(run(1), run(1))
+    assert not np.array_equal(run(1), run(2))
+
+
+def test_noise_decays_per_episode_to_its_floor():
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL, noise_sigma=0.4, noise_decay=0.5, noise_sigma_min=0.1))
+    sigmas = []
+    for _ in range(4):
+        agent.reset()
+        sigmas.append(agent.noise.sigma)
+    assert sigmas == [0.4, 0.2, 0.1, 0.1]
+
+
+def test_save_and_load_round_trip(tmp_path):
+    agent = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=0)
+    agent.reset()
+    obs = np.ones((20, 33))
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    loaded = rl.DDPGAgent.from_checkpoint(path)
+    np.testing.assert_array_equal(loaded.act(obs, explore=False), agent.act(obs, explore=False))
+    assert loaded.config == agent.config and loaded.episodes == 1
+    other = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=9)
+    other.load(path)
+    np.testing.assert_array_equal(other.act(obs, explore=False), agent.act(obs, explore=False))
+
+
+def test_loading_a_foreign_file_or_wrong_shapes_is_a_clear_error(tmp_path):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    agent = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL))
+    with pytest.raises(ValueError, match="not a reacher_lib checkpoint"):
+        agent.load(junk)
+    tensors = tmp_path / "tensors.pt"
+    torch.save({"weights": torch.zeros(3)}, tensors)
+    with pytest.raises(ValueError, match="not a reacher_lib"):
+        agent.load(tensors)
+    with pytest.raises(FileNotFoundError):
+        agent.load(tmp_path / "missing.pt")
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    with pytest.raises(ValueError, match="network shapes"):
+        rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**{**SMALL, "actor_hidden": (16, 16)})).load(path)
+    with pytest.raises(ValueError, match="num_arms"):
+        rl.DDPGAgent(33, 4, 5, rl.DDPGConfig(**SMALL)).load(path)
+
+
+def test_save_is_atomic_and_leaves_no_temporary_files(tmp_path):
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL))
+    path = tmp_path / "agent.pt"
+    agent.save(path)
+    agent.save(path)  # overwriting is fine
+    assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]
