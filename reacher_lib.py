@@ -26,10 +26,12 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Iterator, NamedTuple
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm.auto import tqdm
 
 
 @contextlib.contextmanager
@@ -85,8 +87,10 @@ OBSERVATION_LAYOUT: dict[str, slice] = {
 #: size, which it learns from much faster than from raw speeds of 50.
 OBSERVATION_SCALE = np.array([10, 10, 10, 1, 1, 1, 1, 5, 5, 5, 20, 20, 20] * 2 + [10] * 6 + [1], dtype=np.float32)
 
-#: Meaning of the four action entries of an arm, each in [-1, 1] and scaled by `MAX_TORQUE`.
-ACTION_LAYOUT = ("shoulder axis 1 (x)", "shoulder axis 2 (y)", "elbow axis 1 (x)", "elbow axis 2 (y)")
+#: Meaning of the four action entries of an arm, each in [-1, 1] and scaled by `MAX_TORQUE`: as in the
+#: original, torques about the world's horizontal axes on the two segments' bodies. The first two
+#: reach the shoulder's two axes, the last two the elbow's (see `ReacherEnv.torque_map`).
+ACTION_LAYOUT = ("upper segment, world x", "upper segment, world y", "forearm, world x", "forearm, world y")
 
 UPPER_LENGTH = 7.0  # shoulder to elbow; the capsule spans 6 of it (0.5 of joint gap at each end)
 FOREARM_LENGTH = 6.0  # elbow to the hand's centre
@@ -130,7 +134,7 @@ class ReacherEnv:
 
     observation_size = 33
     action_size = 4
-    max_steps = MAX_STEPS
+    observation_scale = OBSERVATION_SCALE
 
     def __init__(
         self,
@@ -140,6 +144,7 @@ class ReacherEnv:
         goal_radius: float = 3.5,
         goal_speed: float = 1.0,
         render_mode: str | None = None,
+        max_steps: int = MAX_STEPS,
     ) -> None:
         if not isinstance(num_arms, (int, np.integer)) or num_arms < 1:
             raise ValueError(f"num_arms must be a positive integer, got {num_arms!r}")
@@ -149,6 +154,9 @@ class ReacherEnv:
             raise ValueError(f"goal_speed must be >= 0 (degrees per physics step), got {goal_speed!r}")
         if render_mode not in (None, "rgb_array", "human"):
             raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
+        if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        self.max_steps = int(max_steps)  # 1000 in the original; shorter episodes are for quick tests
         self.num_arms = int(num_arms)
         self.goal_radius = float(goal_radius)
         self.goal_speed = float(goal_speed)
@@ -245,7 +253,7 @@ class ReacherEnv:
                                     np.full_like(angle, GOAL_HEIGHT)], axis=-1)  # (4001, n, 3)
         self._physics_steps = 0
         self._steps = 0
-        segments = self._read_segments()
+        self._segments_now = segments = self._read_segments()
         return self._observe(segments, self._hand_from_forearm(segments[n:])), {}
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -255,8 +263,8 @@ class ReacherEnv:
             raise RuntimeError("call reset() before step()")
         if self._steps >= self.max_steps:
             raise RuntimeError(f"the episode ended after {self.max_steps} steps: call reset() to start another")
-        actions = self._check_actions(actions)
-        torques = (np.clip(actions, -1.0, 1.0) * MAX_TORQUE).ravel().tolist()
+        actions = np.clip(self._check_actions(actions), -1.0, 1.0)
+        torques = (MAX_TORQUE * np.einsum("nij,nj->ni", self.torque_map(), actions)).ravel().tolist()
         body, joints, c, substeps = self._body, self._joints, self._client, PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
         for k in range(substeps):
@@ -267,7 +275,7 @@ class ReacherEnv:
                 hands[k] = self._hand_positions()
         self._physics_steps += substeps
         self._steps += 1
-        segments = self._read_segments()
+        self._segments_now = segments = self._read_segments()
         hands[-1] = self._hand_from_forearm(segments[self.num_arms:])
         goals = self._goal_path[self._physics_steps - substeps + 1:self._physics_steps + 1]
         distance = np.linalg.norm(hands - goals, axis=2)  # (substeps, num_arms)
@@ -277,6 +285,27 @@ class ReacherEnv:
         terminated = np.zeros(self.num_arms, dtype=bool)  # reaching is never over early
         truncated = np.full(self.num_arms, self._steps >= self.max_steps)
         return self._observe(segments, hands[-1]), reward, terminated, truncated, {"goal_distance": distance[-1]}
+
+    def torque_map(self) -> np.ndarray:
+        """(num_arms, 4, 4) matrices B with joint torques = MAX_TORQUE * B @ action, for the current pose.
+
+        As in the original, an action is two torques about the world's horizontal axes x and y:
+        actions 0-1 on the upper segment's body, 2-3 on the forearm's. A torque on a body reaches a
+        joint as its component along that joint's axis (and the forearm's reaches the shoulder as
+        well, as an outside push on the whole arm would). The joint axes are x (fixed), the upper
+        segment's y (shoulder); the upper segment's x and the forearm's y (elbow). The map is taken
+        at the start of a step and held for its 4 physics steps, like the action.
+        """
+        n = self.num_arms
+        upper, forearm = self._segments_now[:n, 3:7], self._segments_now[n:, 3:7]
+        shoulder_2, elbow_1, elbow_2 = _rotated_axis(upper, 1), _rotated_axis(upper, 0), _rotated_axis(forearm, 1)
+        B = np.zeros((n, 4, 4))
+        B[:, 0, 0] = B[:, 0, 2] = 1.0  # shoulder axis 1 is world x: both bodies' x torques reach it
+        B[:, 1, 0] = B[:, 1, 2] = shoulder_2[:, 0]
+        B[:, 1, 1] = B[:, 1, 3] = shoulder_2[:, 1]
+        B[:, 2, 2:] = elbow_1[:, :2]  # the elbow feels the forearm's torque only
+        B[:, 3, 2:] = elbow_2[:, :2]
+        return B
 
     def _check_actions(self, actions) -> np.ndarray:
         expected = (self.num_arms, self.action_size)
@@ -400,6 +429,14 @@ class ReacherEnv:
 
 
 
+def _rotated_axis(quaternion: np.ndarray, axis: int) -> np.ndarray:
+    """Column `axis` (0: x, 1: y) of the rotation matrices of quaternions (n, 4) in x y z w order."""
+    x, y, z, w = quaternion.T
+    if axis == 0:
+        return np.column_stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
+    return np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])
+
+
 def _wrap(angle: np.ndarray) -> np.ndarray:
     """Angles folded into [-pi, pi)."""
     return (angle + np.pi) % (2 * np.pi) - np.pi
@@ -492,7 +529,10 @@ def scripted_policy(env: ReacherEnv, stiffness: float = 40.0) -> Callable[[np.nd
         q_next = arm_inverse_kinematics(goal_next, reference=q_goal)
         qd_goal = _wrap(q_next - q_goal) / lead
         qdd = stiffness * _wrap(q_goal - q) + damping * (qd_goal - qd)
-        return np.clip(env.inverse_dynamics(q, qd, qdd) / MAX_TORQUE, -1.0, 1.0)
+        joint_torques = env.inverse_dynamics(q, qd, qdd) / MAX_TORQUE
+        # actions whose joint torques are these (least squares where the map is singular)
+        actions = np.einsum("nij,nj->ni", np.linalg.pinv(env.torque_map(), rcond=0.1), joint_torques)
+        return np.clip(actions, -1.0, 1.0)
 
     return act
 
@@ -976,14 +1016,7 @@ def soft_update(local: nn.Module, target: nn.Module, tau: float) -> None:
     """
     if not 0.0 <= tau <= 1.0:
         raise ValueError(f"tau must be in [0, 1], got {tau!r}")
-    with torch.no_grad():
-        pairs = [(t, l) for t, l in zip(_state_tensors(target), _state_tensors(local))]
-        floats = [(t, l) for t, l in pairs if t.is_floating_point()]
-        if floats:
-            torch._foreach_lerp_([t for t, _ in floats], [l for _, l in floats], tau)
-        for t, l in pairs:
-            if not t.is_floating_point():
-                t.copy_(l)  # counters such as num_batches_tracked
+    _polyak(_paired_tensors(local, target), tau)
 
 
 def hard_update(local: nn.Module, target: nn.Module) -> None:
@@ -991,8 +1024,23 @@ def hard_update(local: nn.Module, target: nn.Module) -> None:
     soft_update(local, target, 1.0)
 
 
-def _state_tensors(module: nn.Module) -> list[torch.Tensor]:
-    return [*module.parameters(), *module.buffers()]
+def _paired_tensors(local: nn.Module, target: nn.Module) -> tuple[list, list, list]:
+    """(target floats, local floats, [(target, local) integer buffers]) of two networks.
+
+    Pairing walks the modules, which is slow next to the update itself: the agent pairs once.
+    """
+    pairs = list(zip([*target.parameters(), *target.buffers()], [*local.parameters(), *local.buffers()]))
+    floats = [(t, l) for t, l in pairs if t.is_floating_point()]
+    return [t for t, _ in floats], [l for _, l in floats], [(t, l) for t, l in pairs if not t.is_floating_point()]
+
+
+def _polyak(paired: tuple[list, list, list], tau: float) -> None:
+    targets, locals_, counters = paired
+    with torch.no_grad():
+        if targets:
+            torch._foreach_lerp_(targets, locals_, tau)  # t + tau * (l - t), for every tensor at once
+        for t, l in counters:
+            t.copy_(l)  # counters such as num_batches_tracked
 
 
 def check_soft_update(fn: Callable) -> None:
@@ -1064,9 +1112,9 @@ class DDPGConfig:
     """Adam learning rate of the critic."""
     weight_decay: float = 0.0
     """L2 weight decay of the critic's optimiser (the DDPG paper used 1e-2)."""
-    actor_hidden: tuple[int, ...] = (256, 256)
+    actor_hidden: tuple[int, ...] = (128, 128)
     """Hidden layer sizes of the actor."""
-    critic_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (128, 128)
     """Hidden layer sizes of the critic; the action joins after the first."""
     batch_norm: bool = False
     """Batch normalisation after the first layer of both networks (and every hidden layer of the actor)."""
@@ -1076,11 +1124,11 @@ class DDPGConfig:
     """Scale of the noise's Gaussian draws at the first episode."""
     noise_theta: float = 0.15
     """Pull of the OU process back toward 0, per step, in (0, 1]."""
-    noise_decay: float = 1.0
+    noise_decay: float = 0.97
     """Factor on noise_sigma per episode, in (0, 1]: sigma at episode e is noise_sigma * noise_decay**e."""
-    noise_sigma_min: float = 0.0
+    noise_sigma_min: float = 0.05
     """Floor under the decayed noise scale."""
-    n_step: int = 1
+    n_step: int = 3
     """Rewards summed before bootstrapping (n-step returns, seeds/003); 1 is plain DDPG."""
     learn_every: int = 1
     """Environment steps between learning phases."""
@@ -1088,7 +1136,7 @@ class DDPGConfig:
     """Learning updates per learning phase (seeds/004 used 10 every 20 steps)."""
     grad_clip: float | None = 1.0
     """Largest L2 norm of the critic's gradient per update; None for no clipping."""
-    warmup_steps: int = 0
+    warmup_steps: int = 1000
     """Environment steps at the start with uniform random actions and no learning."""
 
     def __post_init__(self) -> None:
@@ -1151,6 +1199,9 @@ class DDPGAgent:
         self.critic_optimizer = torch.optim.Adam(self.critic_local.parameters(), lr=config.lr_critic,
                                                  weight_decay=config.weight_decay, fused=True)
         self._actor_params = list(self.actor_local.parameters())
+        self._critic_params = list(self.critic_local.parameters())
+        self._targets = [_paired_tensors(self.critic_local, self.critic_target),
+                         _paired_tensors(self.actor_local, self.actor_target)]
         self.buffer = ReplayBuffer(config.buffer_size, obs_size, action_size, seed=seeds[2])
         shape = (num_arms, action_size)
         if config.noise == "ou":
@@ -1232,7 +1283,7 @@ class DDPGAgent:
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         if c.grad_clip is not None:
-            nn.utils.clip_grad_norm_(self.critic_local.parameters(), c.grad_clip, foreach=True)
+            nn.utils.clip_grad_norm_(self._critic_params, c.grad_clip, foreach=True)
         self.critic_optimizer.step()
 
         actor_loss = -self.critic_local(obs, self.actor_local(obs)).mean()
@@ -1242,8 +1293,8 @@ class DDPGAgent:
             param.grad = grad
         self.actor_optimizer.step()
 
-        soft_update(self.critic_local, self.critic_target, c.tau)
-        soft_update(self.actor_local, self.actor_target, c.tau)
+        for paired in self._targets:  # soft_update of both targets, with their tensors paired once
+            _polyak(paired, c.tau)
         self.updates += 1
         return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item()}
 
@@ -1251,9 +1302,9 @@ class DDPGAgent:
 
     _FORMAT = "reacher_lib.DDPGAgent/1"
 
-    def state_dict(self) -> dict:
-        """Networks, optimisers, noise and counters: everything but the replay buffer."""
-        return {
+    def state_dict(self, optimizers: bool = True) -> dict:
+        """Networks, optimisers (unless `optimizers=False`), noise and counters: all but the replay buffer."""
+        state = {
             "format": self._FORMAT,
             "sizes": [self.obs_size, self.action_size, self.num_arms],
             "config": dataclasses.asdict(self.config),
@@ -1264,6 +1315,9 @@ class DDPGAgent:
             "noise_state": torch.as_tensor(getattr(self.noise, "state", np.zeros(0))),
             "counters": [self.steps, self.updates, self.episodes],
         }
+        if not optimizers:  # half the size: enough to act, evaluate, or train on with fresh optimisers
+            del state["actor_optimizer"], state["critic_optimizer"]
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         if not isinstance(state, dict) or state.get("format") != self._FORMAT:
@@ -1279,30 +1333,43 @@ class DDPGAgent:
             first = str(exc).splitlines()
             raise ValueError("the checkpoint's network shapes do not match this agent's: "
                              + " ".join(line.strip() for line in first[1:3])) from None
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        if "actor_optimizer" in state:
+            self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+            self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         if hasattr(self.noise, "state") and state["noise_state"].shape == self.noise.state.shape:
             self.noise.state = state["noise_state"].numpy().copy()
         self.steps, self.updates, self.episodes = (int(v) for v in state["counters"])
 
-    def save(self, path: str | os.PathLike) -> None:
+    def save(self, path: str | os.PathLike, optimizers: bool = True) -> None:
         """Write a checkpoint atomically: to a temporary file first, then renamed over `path`."""
-        _atomic_torch_save(self.state_dict(), path)
+        _atomic_torch_save(self.state_dict(optimizers), path)
 
     def load(self, path: str | os.PathLike) -> None:
-        """Load a checkpoint written by `save` (tensors only: loading cannot run code)."""
-        self.load_state_dict(_load_checkpoint(path))
+        """Load a checkpoint written by `save` or by `train` (tensors only: loading cannot run code)."""
+        self.load_state_dict(_agent_state(_load_checkpoint(path), path))
+
+    @classmethod
+    def for_env(cls, env: ReacherEnv, config: DDPGConfig | None = None, seed: int | None = None) -> "DDPGAgent":
+        """An agent sized for `env`, its inputs scaled by the environment's `observation_scale`."""
+        return cls(env.observation_size, env.action_size, env.num_arms, config, seed=seed,
+                   obs_scale=env.observation_scale)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, seed: int | None = None) -> "DDPGAgent":
         """A new agent with the sizes and config stored in the checkpoint at `path`, loaded from it."""
-        state = _load_checkpoint(path)
-        if not isinstance(state, dict) or state.get("format") != cls._FORMAT:
-            raise ValueError(f"{path} is not a reacher_lib DDPGAgent checkpoint")
+        state = _agent_state(_load_checkpoint(path), path)
         obs_size, action_size, num_arms = state["sizes"]
         agent = cls(obs_size, action_size, num_arms, DDPGConfig(**state["config"]), seed=seed)
         agent.load_state_dict(state)
         return agent
+
+
+def _agent_state(state: dict, path) -> dict:
+    """The agent's part of a checkpoint: the whole of an agent's, the "agent" entry of a training run's."""
+    state = state.get("agent", state)
+    if not isinstance(state, dict) or state.get("format") != DDPGAgent._FORMAT:
+        raise ValueError(f"{path} is not a reacher_lib DDPGAgent checkpoint")
+    return state
 
 
 def _atomic_torch_save(obj, path: str | os.PathLike) -> None:
@@ -1332,8 +1399,301 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
 
 
 # ---------------------------------------------------------------------------
+# 7. Training and the solve criterion
+# ---------------------------------------------------------------------------
+
+
+class ScoreTracker:
+    """The course's solve criterion, kept episode by episode.
+
+    `add(arm_scores)` takes one episode's arm scores (the undiscounted sum of each arm's rewards)
+    and records their mean, the episode score. The environment is solved at the episode that
+    completes the first window of `window` consecutive episodes whose mean score is at least
+    `threshold`: `solved_at` is that episode's number, counted from 1, so 100 is the earliest
+    possible with the default window. (Some reports print `solved_at - 100`, the number of
+    episodes before the winning window.)
+    """
+
+    def __init__(self, threshold: float = 30.0, window: int = 100) -> None:
+        if not isinstance(window, (int, np.integer)) or window < 1:
+            raise ValueError(f"window must be a positive integer, got {window!r}")
+        if not math.isfinite(threshold):
+            raise ValueError(f"threshold must be a finite number, got {threshold!r}")
+        self.threshold, self.window = float(threshold), int(window)
+        self.episode_scores: list[float] = []
+        self.window_means: list[float] = []  # mean of the last `window` episodes (fewer at first)
+        self.solved_at: int | None = None
+
+    def add(self, arm_scores) -> float:
+        """Record one episode; returns its score, the mean over arms."""
+        arm_scores = np.asarray(arm_scores, dtype=np.float64)
+        if arm_scores.ndim != 1 or arm_scores.size == 0 or not np.isfinite(arm_scores).all():
+            raise ValueError(f"arm_scores must be a non-empty 1-D array of finite scores, got shape {arm_scores.shape}")
+        score = float(arm_scores.mean())
+        self.episode_scores.append(score)
+        recent = self.episode_scores[-self.window:]
+        self.window_means.append(float(np.mean(recent)))
+        if self.solved_at is None and len(recent) == self.window and self.window_means[-1] >= self.threshold:
+            self.solved_at = len(self.episode_scores)
+        return score
+
+    @property
+    def episodes(self) -> int:
+        return len(self.episode_scores)
+
+
+@dataclass
+class TrainingHistory:
+    """What `train` did: one row per episode, and the totals."""
+
+    arm_scores: np.ndarray
+    """(episodes, num_arms): each arm's undiscounted episode score."""
+    episode_scores: np.ndarray
+    """(episodes,): the mean over arms."""
+    window_means: np.ndarray
+    """(episodes,): the mean of the last `window` episode scores (of fewer, before `window`)."""
+    solved_at: int | None
+    """Number of the episode completing the first window with a mean >= threshold, or None."""
+    wall_seconds: float
+    """Time spent training, in seconds (over every run when resumed)."""
+    env_steps: int
+    """Environment steps taken (each moves every arm)."""
+    updates: int
+    """Learning updates done."""
+    interrupted: bool = False
+    """True if training stopped at Ctrl-C."""
+
+
+def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, threshold: float = 30.0,
+          window: int = 100, stop_when_solved: bool = True, checkpoint: str | os.PathLike | None = None,
+          checkpoint_every: int = 10, resume: bool = False, progress: bool = True) -> TrainingHistory:
+    """Train `agent` on `env` for up to `max_episodes` episodes; stop when solved unless told to go on.
+
+    Every step, all arms act in one forward pass and their transitions go to the one shared
+    buffer. With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
+    episodes, at the end, and at Ctrl-C (which stops cleanly and returns what there is);
+    `resume=True` continues from that file. A NaN or inf loss stops training with a RuntimeError
+    and leaves the last good checkpoint in place.
+    """
+    for name, value in (("max_episodes", max_episodes), ("checkpoint_every", checkpoint_every)):
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if (env.num_arms, env.observation_size, env.action_size) != (agent.num_arms, agent.obs_size, agent.action_size):
+        raise ValueError(f"the agent is for {agent.num_arms} arms of ({agent.obs_size} obs, {agent.action_size}"
+                         f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
+    tracker, arm_rows, past_seconds, env_steps = ScoreTracker(threshold, window), [], 0.0, 0
+    if resume:
+        if checkpoint is None:
+            raise ValueError("resume=True needs the checkpoint to resume from")
+        state = _load_checkpoint(checkpoint)
+        if "agent" not in state:
+            raise ValueError(f"{checkpoint} holds an agent, not a training run: nothing to resume")
+        agent.load_state_dict(state["agent"])
+        for row in state["arm_scores"].numpy():
+            tracker.add(row)
+            arm_rows.append(row)
+        past_seconds, env_steps = float(state["wall_seconds"]), int(state["env_steps"])
+
+    start = time.perf_counter()
+
+    def history(interrupted: bool = False) -> TrainingHistory:
+        scores = np.array(arm_rows).reshape(len(arm_rows), env.num_arms)
+        return TrainingHistory(scores, np.array(tracker.episode_scores), np.array(tracker.window_means),
+                               tracker.solved_at, past_seconds + time.perf_counter() - start, env_steps,
+                               agent.updates, interrupted)
+
+    def save() -> None:
+        if checkpoint is not None:
+            run = history()
+            _atomic_torch_save({"format": "reacher_lib.training/1", "agent": agent.state_dict(),
+                                "arm_scores": torch.as_tensor(run.arm_scores), "wall_seconds": run.wall_seconds,
+                                "env_steps": run.env_steps}, checkpoint)
+
+    bar = tqdm(total=max_episodes, initial=tracker.episodes, disable=not progress, unit="episode")
+    try:
+        while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
+            obs, _ = env.reset()
+            agent.reset()
+            arm_scores = np.zeros(env.num_arms)
+            for _ in range(env.max_steps):
+                actions = agent.act(obs)
+                next_obs, reward, terminated, truncated, _ = env.step(actions)
+                losses = agent.step(obs, actions, reward, next_obs, terminated)
+                if losses is not None and not all(math.isfinite(v) for v in losses.values()):
+                    kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
+                    raise RuntimeError(f"a loss became {losses} in episode {tracker.episodes + 1}: training"
+                                       f" diverged (try smaller learning rates){kept}")
+                obs = next_obs  # advance the observation
+                arm_scores += reward
+                env_steps += 1
+                if (terminated | truncated).all():
+                    break
+            arm_rows.append(arm_scores)
+            score = tracker.add(arm_scores)
+            bar.update(1)
+            bar.set_postfix(score=f"{score:.2f}", window=f"{tracker.window_means[-1]:.2f}")
+            if tracker.episodes % checkpoint_every == 0:
+                save()
+    except KeyboardInterrupt:
+        save()
+        return history(interrupted=True)
+    finally:
+        bar.close()
+    save()
+    return history()
+
+
+# ---------------------------------------------------------------------------
+# 8. Evaluation, plots and pictures
+# ---------------------------------------------------------------------------
+
+
+def greedy_policy(agent: DDPGAgent) -> Callable[[np.ndarray], np.ndarray]:
+    """The agent's actor without exploration noise, as a callable obs -> actions."""
+    return lambda obs: agent.act(obs, explore=False)
+
+
+def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = 30.0, ax=None):
+    """Episode scores, their trailing window mean, the solve threshold and the solving episode."""
+    ax = ax or plt.figure(figsize=(8, 4)).gca()
+    scores, means = np.asarray(history.episode_scores), np.asarray(history.window_means)
+    episodes = np.arange(1, len(scores) + 1)
+    ax.plot(episodes, scores, color="tab:blue", alpha=0.6, label="episode score (mean over arms)")
+    ax.plot(episodes, means, color="tab:orange", lw=2, label="trailing mean of 100 episodes")
+    ax.axhline(threshold, color="green", ls="--", label=f"solved: +{threshold:g}")
+    if history.solved_at:
+        ax.axvline(history.solved_at, color="grey", ls=":", label=f"solved at episode {history.solved_at}")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("score")
+    ax.legend(loc="lower right")
+    return ax
+
+
+def record_episode(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
+                   steps: int | None = None, every: int = 5, width: int = 480, height: int = 360) -> dict:
+    """Run one episode (or its first `steps`); return rendered frames (one each `every` steps)
+    and, per step, hand and goal positions relative to their shoulders, each (steps, num_arms, 3)."""
+    steps = env.max_steps if steps is None else steps
+    obs, _ = env.reset(seed=seed)
+    frames, hands, goals, scores = [], [], [], np.zeros(env.num_arms)
+    L = OBSERVATION_LAYOUT
+    for step in range(steps):
+        if step % every == 0:
+            frames.append(env.render(width, height))
+        obs, reward, *_ = env.step(policy(obs))
+        scores += reward
+        hands.append(obs[:, L["hand_position"]])
+        goals.append(obs[:, L["goal_position"]])
+    return {"frames": frames, "hand": np.array(hands), "goal": np.array(goals), "scores": scores}
+
+
+def save_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: int = 12) -> None:
+    """Write frames (RGB uint8 arrays) as an animated GIF, through matplotlib's Pillow writer."""
+    from matplotlib import animation
+
+    if not frames:
+        raise ValueError("no frames to save")
+    height, width = frames[0].shape[:2]
+    fig = plt.figure(figsize=(width / 100, height / 100), dpi=100)
+    ax = fig.add_axes([0, 0, 1, 1])
+    ax.axis("off")
+    image = ax.imshow(frames[0])
+
+    def show(frame):
+        image.set_data(frame)
+        return (image,)
+
+    animation.FuncAnimation(fig, show, frames=frames, blit=True).save(
+        os.fspath(path), writer=animation.PillowWriter(fps=fps))
+    plt.close(fig)
+
+
+def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), ax=None):
+    """Top view of the hands' paths against their goals' circles, for a few arms."""
+    ax = ax or plt.figure(figsize=(5, 5)).gca()
+    for arm in arms:
+        line, = ax.plot(recording["goal"][:, arm, 0], recording["goal"][:, arm, 1], ls="--", lw=1)
+        ax.plot(recording["hand"][:, arm, 0], recording["hand"][:, arm, 1], color=line.get_color(), lw=1.5,
+                label=f"arm {arm}: hand (solid), goal (dashed)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x relative to the shoulder")
+    ax.set_ylabel("y")
+    ax.legend(fontsize=8, loc="upper right")
+    return ax
+
+
+# ---------------------------------------------------------------------------
 # 9. The command line
 # ---------------------------------------------------------------------------
+
+
+#: The trained agent shipped with the package (see notebooks/trained_agent.md for how it was made).
+SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "notebooks", "trained_agent.pt")
+
+
+def _cmd_train(args: argparse.Namespace) -> None:
+    import resource
+
+    os.makedirs(args.out, exist_ok=True)
+    config = DDPGConfig()
+    with ReacherEnv(seed=args.seed) as env:
+        agent = DDPGAgent.for_env(env, config, seed=args.seed)
+        history = train(env, agent, args.max_episodes, checkpoint=os.path.join(args.out, "checkpoint.pt"),
+                        progress=not args.quiet)
+        agent.save(os.path.join(args.out, "agent.pt"), optimizers=False)  # the trained agent alone, small
+    with open(os.path.join(args.out, "scores.csv"), "w") as f:
+        arms = history.arm_scores.shape[1]
+        f.write("episode,score,window_mean," + ",".join(f"arm_{i}" for i in range(arms)) + "\n")
+        for i, (row, score, mean) in enumerate(zip(history.arm_scores, history.episode_scores, history.window_means)):
+            f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + "\n")
+    fig = plt.figure(figsize=(8, 4))
+    plot_scores(history, ax=fig.gca())
+    fig.savefig(os.path.join(args.out, "scores.png"), dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    summary = {
+        "solved_at": history.solved_at, "episodes": len(history.episode_scores),
+        "final_window_mean": float(history.window_means[-1]), "wall_seconds": round(history.wall_seconds, 1),
+        "env_steps": history.env_steps, "updates": history.updates, "interrupted": history.interrupted,
+        "peak_memory_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "seed": args.seed, "config": dataclasses.asdict(config),
+        "command": "python reacher_lib.py " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None,
+    }
+    with open(os.path.join(args.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
+    print(f"{solved}: {summary['episodes']} episodes, {summary['wall_seconds'] / 60:.1f} minutes,"
+          f" last {min(100, summary['episodes'])}-episode mean {summary['final_window_mean']:.2f}; wrote {args.out}/")
+
+
+def _load_agent(path: str) -> DDPGAgent:
+    try:
+        return DDPGAgent.from_checkpoint(path)
+    except (OSError, ValueError) as exc:
+        sys.exit(f"reacher_lib.py: {exc}")
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    agent = _load_agent(args.checkpoint)
+    with ReacherEnv(agent.num_arms, seed=args.seed) as env:
+        scores = evaluate(env, greedy_policy(agent), args.episodes, seed=args.seed).mean(axis=1)
+    result = {"checkpoint": args.checkpoint, "episodes": args.episodes, "seed": args.seed,
+              "mean_score": float(scores.mean()), "std_score": float(scores.std()),
+              "min_score": float(scores.min()), "max_score": float(scores.max())}
+    if args.json:
+        print(json.dumps(result))
+        return
+    print(f"{args.episodes} episode(s), {agent.num_arms} arms, seed {args.seed}: mean score"
+          f" {result['mean_score']:.2f} +- {result['std_score']:.2f} (from {result['min_score']:.2f}"
+          f" to {result['max_score']:.2f})")
+
+
+def _cmd_render(args: argparse.Namespace) -> None:
+    agent = _load_agent(args.checkpoint)
+    with ReacherEnv(agent.num_arms, seed=args.seed) as env:
+        recording = record_episode(env, greedy_policy(agent), seed=args.seed, steps=args.steps, every=args.every)
+    save_gif(recording["frames"], args.out)
+    print(f"wrote {args.out}: {len(recording['frames'])} frames, arms' mean score over {args.steps} steps"
+          f" {recording['scores'].mean():.2f}")
 
 
 def _cmd_baselines(args: argparse.Namespace) -> None:
@@ -1365,15 +1725,39 @@ def _cmd_bench(args: argparse.Namespace) -> None:
 
 
 def _positive_int(text: str) -> int:
-    value = int(text)
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
     if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reacher_lib.py", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
+    train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
+    train_cmd.add_argument("--seed", type=int, default=0)
+    train_cmd.add_argument("--max-episodes", type=_positive_int, default=300)
+    train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
+                           "scores.png and summary.json (default: runs/train)")
+    train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_cmd.set_defaults(run=_cmd_train)
+    evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
+    evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
+                              help="a checkpoint from `train` or `DDPGAgent.save` (default: the shipped agent)")
+    evaluate_cmd.add_argument("--episodes", type=_positive_int, default=5)
+    evaluate_cmd.add_argument("--seed", type=int, default=1000)
+    evaluate_cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate_cmd.set_defaults(run=_cmd_evaluate)
+    render_cmd = commands.add_parser("render", help="save an animated GIF of a trained agent's arms")
+    render_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT)
+    render_cmd.add_argument("--out", required=True, help="the GIF file to write")
+    render_cmd.add_argument("--steps", type=_positive_int, default=250, help="steps to record (default 250 = 20 s)")
+    render_cmd.add_argument("--every", type=_positive_int, default=5, help="record every N-th step")
+    render_cmd.add_argument("--seed", type=int, default=1000)
+    render_cmd.set_defaults(run=_cmd_render)
     baselines = commands.add_parser("baselines", help="score the random and the scripted policy")
     baselines.add_argument("--episodes", type=_positive_int, default=1)
     baselines.add_argument("--arms", type=_positive_int, default=20)

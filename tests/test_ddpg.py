@@ -215,7 +215,7 @@ def test_config_rejects_bad_values_naming_the_field(field, value):
 
 # -- agent -------------------------------------------------------------------------------------
 
-SMALL = dict(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=16, buffer_size=1000)
+SMALL = dict(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=16, buffer_size=1000, warmup_steps=0)
 
 
 def test_agent_acts_for_all_arms_within_range():
@@ -238,7 +238,7 @@ def test_agent_noise_is_per_arm():
 
 
 def test_agent_learns_on_schedule_after_warmup():
-    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL, learn_every=4, learn_times=3, warmup_steps=8), seed=0)
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**{**SMALL, "learn_every": 4, "learn_times": 3, "warmup_steps": 8, "n_step": 1}), seed=0)
     obs = np.zeros((2, 33))
     for step in range(1, 25):
         agent.step(obs, agent.act(obs), np.zeros(2), obs, np.zeros(2))
@@ -247,7 +247,7 @@ def test_agent_learns_on_schedule_after_warmup():
 
 
 def test_learn_returns_losses_and_moves_the_targets_by_tau():
-    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL, tau=0.25), seed=0)
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**SMALL, tau=0.25, n_step=1), seed=0)
     rng = np.random.default_rng(0)
     for _ in range(10):
         agent.step(rng.normal(size=(2, 33)), rng.uniform(-1, 1, (2, 4)), rng.random(2), rng.normal(size=(2, 33)),
@@ -261,7 +261,7 @@ def test_learn_returns_losses_and_moves_the_targets_by_tau():
 
 def test_td_target_bootstraps_unless_terminated():
     agent = rl.DDPGAgent(3, 1, 1, rl.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), batch_size=2,
-                                                gamma=0.9, lr_critic=1e-9, lr_actor=1e-9, grad_clip=None), seed=0)
+                                                gamma=0.9, n_step=1, lr_critic=1e-9, lr_actor=1e-9, grad_clip=None), seed=0)
     obs = torch.zeros(2, 3)
     batch = rl.Batch(obs, torch.zeros(2, 1), torch.tensor([1.0, 1.0]), obs + 1, torch.tensor([0.0, 1.0]))
     next_q = agent.critic_target(batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1).detach()
@@ -335,3 +335,23 @@ def test_save_is_atomic_and_leaves_no_temporary_files(tmp_path):
     agent.save(path)
     agent.save(path)  # overwriting is fine
     assert [p.name for p in tmp_path.iterdir()] == ["agent.pt"]
+
+
+def test_n_step_transitions_sum_discounted_rewards_and_stop_at_a_terminal_step():
+    agent = rl.DDPGAgent(3, 1, 2, rl.DDPGConfig(actor_hidden=(4,), critic_hidden=(4,), batch_size=64,
+                                                n_step=3, gamma=0.5, warmup_steps=10**6), seed=0)
+    agent.reset()
+    for t in range(5):
+        obs = np.full((2, 3), float(t))
+        done = np.array([False, t == 1])  # arm 1's episode ends at its second step
+        agent.step(obs, np.zeros((2, 1)), np.array([1.0, 1.0]), obs + 1, done)
+    buffer = agent.buffer
+    assert len(buffer) == 2 * 3  # steps 0-2, 1-3 and 2-4
+    np.testing.assert_allclose(buffer.rewards[:6:2], 1 + 0.5 + 0.25)
+    np.testing.assert_array_equal(buffer.next_obs[:6:2, 0], [3.0, 4.0, 5.0])  # s_(t+3)
+    # arm 1, window from step 0: rewards of steps 0 and 1, then its terminal step cuts it
+    assert buffer.rewards[1] == pytest.approx(1.5) and buffer.terminated[1] == 1.0
+    assert buffer.terminated[0] == 0.0
+    agent.reset()  # a new episode starts a new window
+    agent.step(np.zeros((2, 3)), np.zeros((2, 1)), np.ones(2), np.zeros((2, 3)), np.zeros(2))
+    assert len(buffer) == 6

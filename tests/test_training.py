@@ -1,0 +1,181 @@
+"""The solve criterion, the training loop, checkpoints, evaluation and pictures."""
+
+import numpy as np
+import pytest
+import torch
+
+import reacher_lib as rl
+
+
+# -- the solve criterion -----------------------------------------------------------------------
+
+
+def test_tracker_solves_at_the_episode_completing_the_first_winning_window():
+    tracker = rl.ScoreTracker(threshold=30.0, window=3)
+    for scores in ([12.0] * 20, [31.0] * 20, [33.0] * 20, [29.5] * 20, [36.0] * 20):
+        tracker.add(scores)
+    assert tracker.episode_scores == [12.0, 31.0, 33.0, 29.5, 36.0]
+    assert tracker.window_means[2] == pytest.approx(25.3333, abs=1e-3)
+    assert tracker.solved_at == 4  # episodes 2-4 average 31.17
+
+
+def test_tracker_needs_a_full_window_and_counts_exactly_the_threshold():
+    tracker = rl.ScoreTracker(threshold=30.0, window=100)
+    for _ in range(99):
+        tracker.add([40.0])
+    assert tracker.solved_at is None  # 99 perfect episodes are not a window of 100
+    tracker.add([40.0])
+    assert tracker.solved_at == 100  # the earliest possible
+    exact = rl.ScoreTracker(threshold=30.0, window=2)
+    exact.add([30.0, 30.0])
+    exact.add([29.0, 31.0])
+    assert exact.solved_at == 2  # a mean of exactly 30 counts
+
+
+def test_tracker_keeps_the_first_solve_and_uses_the_mean_over_arms():
+    tracker = rl.ScoreTracker(threshold=10.0, window=2)
+    for scores in ([0.0, 20.0], [10.0, 10.0], [0.0, 0.0], [20.0, 20.0]):
+        tracker.add(scores)
+    assert tracker.episode_scores == [10.0, 10.0, 0.0, 20.0]
+    assert tracker.solved_at == 2  # and a later dip does not undo it
+
+
+def test_tracker_rejects_bad_input():
+    with pytest.raises(ValueError, match="window"):
+        rl.ScoreTracker(window=0)
+    tracker = rl.ScoreTracker()
+    for bad in ([], [[1.0, 2.0]], [np.nan]):
+        with pytest.raises(ValueError, match="arm_scores"):
+            tracker.add(bad)
+    assert tracker.episodes == 0
+
+
+# -- training ----------------------------------------------------------------------------------
+
+QUICK = dict(actor_hidden=(16, 16), critic_hidden=(16, 16), batch_size=16, buffer_size=5000, warmup_steps=10)
+
+
+def quick_setup(seed=0, **config):
+    env = rl.ReacherEnv(2, seed=seed, max_steps=50)
+    agent = rl.DDPGAgent.for_env(env, rl.DDPGConfig(**{**QUICK, **config}), seed=seed)
+    return env, agent
+
+
+def test_train_records_every_episode_and_stops_when_solved():
+    env, agent = quick_setup()
+    history = rl.train(env, agent, max_episodes=10, threshold=-1.0, window=3, progress=False)
+    assert history.solved_at == 3 and len(history.episode_scores) == 3  # solved, so it stopped
+    assert history.arm_scores.shape == (3, 2)
+    np.testing.assert_allclose(history.episode_scores, history.arm_scores.mean(axis=1))
+    assert history.env_steps == 150 and history.updates > 0 and history.wall_seconds > 0
+    env2, agent2 = quick_setup()
+    longer = rl.train(env2, agent2, max_episodes=5, threshold=-1.0, window=3, stop_when_solved=False,
+                      progress=False)
+    assert len(longer.episode_scores) == 5 and longer.solved_at == 3
+
+
+def test_train_is_reproducible_from_the_seeds():
+    runs = []
+    for _ in range(2):
+        env, agent = quick_setup(seed=3)
+        runs.append(rl.train(env, agent, max_episodes=3, window=100, progress=False).arm_scores)
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_checkpoint_and_resume_continue_the_run(tmp_path):
+    path = tmp_path / "run.pt"
+    env, agent = quick_setup()
+    first = rl.train(env, agent, max_episodes=2, window=100, checkpoint=path, progress=False)
+    env2, agent2 = quick_setup(seed=9)
+    resumed = rl.train(env2, agent2, max_episodes=4, window=100, checkpoint=path, resume=True, progress=False)
+    assert len(resumed.episode_scores) == 4
+    np.testing.assert_array_equal(resumed.arm_scores[:2], first.arm_scores)
+    assert agent2.episodes == 4 and agent2.updates > agent.updates
+    assert resumed.env_steps == 200
+    loaded = rl.DDPGAgent.from_checkpoint(path)  # a training checkpoint also loads as an agent
+    assert loaded.episodes == 4
+
+
+def test_ctrl_c_stops_cleanly_saves_and_returns_what_there_is(tmp_path, monkeypatch):
+    path = tmp_path / "run.pt"
+    env, agent = quick_setup()
+    real_step, calls = env.step, []
+
+    def step(actions):
+        calls.append(1)
+        if len(calls) == 120:  # in the third episode
+            raise KeyboardInterrupt
+        return real_step(actions)
+
+    monkeypatch.setattr(env, "step", step)
+    history = rl.train(env, agent, max_episodes=10, window=100, checkpoint=path, progress=False)
+    assert history.interrupted and len(history.episode_scores) == 2
+    state = torch.load(path, weights_only=True)
+    assert state["arm_scores"].shape == (2, 2)
+
+
+def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    path = tmp_path / "run.pt"
+    env, agent = quick_setup()
+    rl.train(env, agent, max_episodes=1, window=100, checkpoint=path, progress=False)
+    good = path.read_bytes()
+    monkeypatch.setattr(agent, "learn", lambda batch: {"critic_loss": float("nan"), "actor_loss": 0.0})
+    with pytest.raises(RuntimeError, match="nan.*last good checkpoint"):
+        rl.train(env, agent, max_episodes=3, window=100, checkpoint=path, resume=True, progress=False)
+    assert path.read_bytes() == good
+
+
+def test_train_rejects_a_mismatched_agent_and_bad_arguments(tmp_path):
+    env, _ = quick_setup()
+    other = rl.DDPGAgent(33, 4, 5, rl.DDPGConfig(**QUICK))
+    with pytest.raises(ValueError, match="arms"):
+        rl.train(env, other, max_episodes=1, progress=False)
+    _, agent = quick_setup()
+    with pytest.raises(ValueError, match="max_episodes"):
+        rl.train(env, agent, max_episodes=0)
+    with pytest.raises(ValueError, match="resume"):
+        rl.train(env, agent, max_episodes=1, resume=True)
+    agent_only = tmp_path / "agent.pt"
+    agent.save(agent_only)
+    with pytest.raises(ValueError, match="not a training run"):
+        rl.train(env, agent, max_episodes=1, checkpoint=agent_only, resume=True, progress=False)
+
+
+# -- evaluation and pictures -------------------------------------------------------------------
+
+
+def test_evaluate_runs_without_noise_and_repeats_under_a_seed():
+    env, agent = quick_setup()
+    agent.reset()
+    policy = rl.greedy_policy(agent)
+    first = rl.evaluate(env, policy, episodes=2, seed=5)
+    again = rl.evaluate(env, policy, episodes=2, seed=5)
+    assert first.shape == (2, 2)
+    np.testing.assert_array_equal(first, again)
+
+
+def test_plot_scores_draws_scores_window_and_threshold():
+    import matplotlib
+    matplotlib.use("Agg")
+    tracker = rl.ScoreTracker(window=2)
+    for score in (10.0, 31.0, 35.0):
+        tracker.add([score])
+    ax = rl.plot_scores(tracker)
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert any("episode score" in l for l in labels) and any("solved at episode 3" in l for l in labels)
+    np.testing.assert_allclose(ax.get_lines()[1].get_ydata(), [10.0, 20.5, 33.0])
+
+
+def test_record_episode_and_gif(tmp_path):
+    from PIL import Image
+
+    env = rl.ReacherEnv(2, seed=0, max_steps=20)
+    recording = rl.record_episode(env, rl.scripted_policy(env), seed=0, every=5, width=64, height=48)
+    assert len(recording["frames"]) == 4 and recording["frames"][0].shape == (48, 64, 3)
+    assert recording["hand"].shape == (20, 2, 3) and recording["goal"].shape == (20, 2, 3)
+    path = tmp_path / "arms.gif"
+    rl.save_gif(recording["frames"], path)
+    with Image.open(path) as gif:
+        assert gif.n_frames == 4 and gif.size == (64, 48)
+    with pytest.raises(ValueError, match="frames"):
+        rl.save_gif([], path)
