@@ -2,8 +2,18 @@
 
 One module that reads top to bottom in the order the notebooks teach it:
 
-1. the environment: twenty two-jointed PyBullet arms reaching for circling goals;
-2. benchmarks and the command line.
+1. the environment: twenty two-jointed PyBullet arms reaching for circling goals, the baselines
+   and the speed benchmark;
+2. the replay buffer;
+3. exploration noise;
+4. the actor and the critic;
+5. target networks and soft updates;
+6. the DDPG agent;
+7. training and the solve criterion;
+8. evaluation, plots and pictures;
+9. the command line (`python reacher_lib.py --help`).
+
+Each section depends only on those above it.
 
 The task reproduces the Unity ML-Agents "Reacher" (20 agents) of the classic deep-RL course: the
 same observation layout (33 floats per arm), the same actions (4 torques per arm in [-1, 1]) and the
@@ -914,7 +924,7 @@ class Actor(nn.Module):
     layer starts uniform in +-3e-3, so the first actions are near 0 and the tanh is not saturated.
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (256, 256),
+    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (128, 128),
                  batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
         super().__init__()
         hidden = _check_hidden(hidden)
@@ -941,7 +951,7 @@ class Critic(nn.Module):
     (BatchNorm) -> ReLU, then [that, action] -> [Linear -> ReLU] per further hidden size -> Linear.
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (256, 256),
+    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (128, 128),
                  batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
         super().__init__()
         hidden = _check_hidden(hidden)
@@ -1380,6 +1390,9 @@ def _atomic_torch_save(obj, path: str | os.PathLike) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes files private; a checkpoint is an ordinary file
         os.replace(tmp, path)  # a crash before this line leaves the old file whole
     except BaseException:
         os.unlink(tmp)
@@ -1535,6 +1548,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
             if tracker.episodes % checkpoint_every == 0:
                 save()
     except KeyboardInterrupt:
+        agent.episodes = tracker.episodes  # the unfinished episode does not count (nor decay the noise)
         save()
         return history(interrupted=True)
     finally:

@@ -246,3 +246,15 @@ def test_evaluate_returns_a_score_per_episode_and_arm():
         assert scores.shape == (2, 3)
         with pytest.raises(ValueError, match="episodes"):
             rl.evaluate(env, lambda obs: np.zeros((3, 4)), episodes=0)
+
+
+def test_actions_are_world_frame_torques_on_the_segments(env):
+    env.reset(seed=12)
+    # hanging straight down, world x and y are exactly the joints' axes
+    np.testing.assert_allclose(env.torque_map(), np.tile([[1, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0], [0, 0, 0, 1]],
+                                                         (20, 1, 1)), atol=1e-6)
+    obs = env.reset(seed=12)[0]
+    for _ in range(20):
+        obs = env.step(np.tile([0.7, 0.0, 0.0, 0.0], (20, 1)))[0]
+    hand = obs[:, rl.OBSERVATION_LAYOUT["hand_position"]]
+    assert (hand[:, 1] > 2.0).all() and np.abs(hand[:, 0]).max() < 1e-3  # a push about x swings the arm toward +y

@@ -110,6 +110,7 @@ def test_ctrl_c_stops_cleanly_saves_and_returns_what_there_is(tmp_path, monkeypa
     monkeypatch.setattr(env, "step", step)
     history = rl.train(env, agent, max_episodes=10, window=100, checkpoint=path, progress=False)
     assert history.interrupted and len(history.episode_scores) == 2
+    assert agent.episodes == 2  # the unfinished third episode does not count
     state = torch.load(path, weights_only=True)
     assert state["arm_scores"].shape == (2, 2)
 

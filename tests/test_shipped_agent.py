@@ -1,0 +1,72 @@
+"""The trained agent shipped in notebooks/ and the command line around it."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import reacher_lib as rl
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_cli(*args, timeout=600):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "reacher_lib.py"), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_shipped_agent_scores_over_30_on_unseen_goals():
+    agent = rl.DDPGAgent.from_checkpoint(rl.SHIPPED_CHECKPOINT)
+    with rl.ReacherEnv(20, seed=0) as env:
+        scores = rl.evaluate(env, rl.greedy_policy(agent), episodes=2, seed=987_654)  # training used seed 0
+    assert scores.mean() >= 30.0
+    assert os.path.getsize(rl.SHIPPED_CHECKPOINT) < 500_000
+
+
+def test_cli_evaluate_prints_one_json_object_with_the_mean_score():
+    done = run_cli("evaluate", "--episodes", "1", "--seed", "31", "--json")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["mean_score"] >= 30.0 and result["episodes"] == 1
+
+
+def test_cli_rejects_bad_arguments_with_a_usage_line():
+    done = run_cli("evaluate", "--episodes", "zero")
+    assert done.returncode == 2 and "usage:" in done.stderr and "positive integer" in done.stderr
+    done = run_cli("train", "--max-episodes", "-3")
+    assert done.returncode == 2 and "usage:" in done.stderr
+
+
+def test_cli_says_in_one_line_when_a_checkpoint_is_missing_or_foreign(tmp_path):
+    done = run_cli("evaluate", str(tmp_path / "missing.pt"))
+    assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "no checkpoint" in done.stderr
+    foreign = tmp_path / "foreign.pt"
+    foreign.write_text("hello")
+    done = run_cli("render", str(foreign), "--out", str(tmp_path / "x.gif"))
+    assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "not a reacher_lib" in done.stderr
+
+
+def test_cli_render_writes_a_gif(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "arms.gif"
+    done = run_cli("render", "--out", str(out), "--steps", "20", "--every", "10")
+    assert done.returncode == 0, done.stderr
+    with Image.open(out) as gif:
+        assert gif.n_frames == 2
+
+
+def test_cli_train_writes_its_outputs(tmp_path):
+    # two short episodes of the real command: the files and their fields, not the learning
+    done = run_cli("train", "--seed", "3", "--max-episodes", "2", "--out", str(tmp_path), "--quiet", timeout=900)
+    assert done.returncode == 0, done.stderr
+    for name in ("checkpoint.pt", "agent.pt", "scores.csv", "scores.png", "summary.json"):
+        assert (tmp_path / name).exists(), name
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["seed"] == 3 and summary["solved_at"] is None
+    assert summary["config"]["batch_size"] == rl.DDPGConfig().batch_size and summary["wall_seconds"] > 0
+    rows = (tmp_path / "scores.csv").read_text().splitlines()
+    assert rows[0].startswith("episode,score,window_mean,arm_0") and len(rows) == 3
