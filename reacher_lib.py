@@ -11,7 +11,8 @@ One module that reads top to bottom in the order the notebooks teach it:
 6. the DDPG agent;
 7. training and the solve criterion;
 8. evaluation, plots and pictures;
-9. the command line (`python reacher_lib.py --help`).
+9. using it from other code: the course's `UnityEnvironment`, and Gymnasium;
+10. the command line (`python reacher_lib.py --help`).
 
 Each section depends only on those above it.
 
@@ -37,6 +38,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterator, NamedTuple
 
 import matplotlib.pyplot as plt
+import gymnasium
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -97,6 +99,14 @@ OBSERVATION_LAYOUT: dict[str, slice] = {
 #: size, which it learns from much faster than from raw speeds of 50.
 OBSERVATION_SCALE = np.array([10, 10, 10, 1, 1, 1, 1, 5, 5, 5, 20, 20, 20] * 2 + [10] * 6 + [1], dtype=np.float32)
 
+#: The largest size each observation entry can take, in layout order, from the arm's geometry and
+#: the joint speed cap (7 rad/s per hinge, 2 hinges per joint): segment centres 3.5 and 10 from the
+#: shoulder, the hand 13; turn rates 14 and 28 rad/s; centre speeds 14 * 3.5 and 14 * 7 + 28 * 3. The
+#: last entry, the goal speed, is bounded by the environment's `goal_speed`. 1 % on top leaves room
+#: for rounding (a unit quaternion's entry can come out as 1.0000001). For Gymnasium's spaces.
+OBSERVATION_BOUND = 1.01 * np.array([3.5] * 3 + [1] * 4 + [14] * 3 + [49] * 3 + [10] * 3 + [1] * 4 + [28] * 3
+                                    + [182] * 3 + [8, 8, 1] + [13] * 3 + [1], dtype=np.float32)
+
 #: Meaning of the four action entries of an arm, each in [-1, 1] and scaled by `MAX_TORQUE`: as in the
 #: original, torques about the world's horizontal axes on the two segments' bodies. The first two
 #: reach the shoulder's two axes, the last two the elbow's (see `ReacherEnv.torque_map`).
@@ -115,6 +125,7 @@ PHYSICS_DT = 0.02  # seconds per physics step
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
+ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fewer than 128 joints
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
 # Each two-axis joint is two hinges joined by a light gimbal ring. The ring's inertia keeps the
 # gimbal-lock pose (segment along the first hinge axis) from spinning the segment about its own
@@ -207,9 +218,23 @@ class ReacherEnv:
             rgbaColors=[[0.85, 0.85, 0.9, 1], [0.2, 0.3, 0.9, 1]], physicsClientId=c)
         ring_vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.6, rgbaColor=[0.3, 0.3, 0.3, 1],
                                         physicsClientId=c)
+        # One multibody per group of up to ARMS_PER_BODY arms: PyBullet's joint-array calls take
+        # fewer than 128 joints. The 20 arms of the task are one body, so each state read is one call.
+        groups = [range(start, min(n, start + ARMS_PER_BODY)) for start in range(0, n, ARMS_PER_BODY)]
+        self._bodies = [self._build_arms(arms, upper_col, upper_vis, fore_col, fore_vis, ring_vis) for arms in groups]
+        self._joints = [list(range(4 * len(arms))) for arms in groups]  # per body
+        self._segment_links = [joints[1::4] + joints[3::4] for joints in self._joints]  # its uppers, its forearms
+        self._forearm_links = [joints[3::4] for joints in self._joints]
+        self._torque_slices = [slice(4 * arms.start, 4 * arms.stop) for arms in groups]  # in the flat torques
+        self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
+
+    def _build_arms(self, arms: range, upper_col: int, upper_vis: int, fore_col: int, fore_vis: int,
+                    ring_vis: int) -> int:
+        """One fixed multibody holding `arms` as branches, torque-driven; returns its id."""
+        c = self._client
         links: dict[str, list] = {k: [] for k in ("mass", "col", "vis", "pos", "inertial", "parent", "axis")}
-        for arm in range(n):
-            first = 4 * arm  # link indices of this arm: ring, upper, ring, forearm
+        for i, arm in enumerate(arms):
+            first = 4 * i  # link indices of this arm: ring, upper, ring, forearm
             for mass, col, vis, pos, inertial, parent, axis in (
                 (_RING_MASS, -1, ring_vis, self._shoulders[arm], 0.0, 0, [1, 0, 0]),
                 (SEGMENT_MASS, upper_col, upper_vis, [0, 0, 0], -UPPER_LENGTH / 2, first + 1, [0, 1, 0]),
@@ -218,27 +243,25 @@ class ReacherEnv:
             ):
                 for key, value in zip(links, (mass, col, vis, list(pos), [0, 0, inertial], parent, axis)):
                     links[key].append(value)
-        self._body = pb.createMultiBody(
+        count = 4 * len(arms)
+        body = pb.createMultiBody(
             baseMass=0, basePosition=[0, 0, 0],
             linkMasses=links["mass"], linkCollisionShapeIndices=links["col"],
             linkVisualShapeIndices=links["vis"], linkPositions=links["pos"],
-            linkOrientations=[[0, 0, 0, 1]] * (4 * n), linkInertialFramePositions=links["inertial"],
-            linkInertialFrameOrientations=[[0, 0, 0, 1]] * (4 * n), linkParentIndices=links["parent"],
-            linkJointTypes=[pb.JOINT_REVOLUTE] * (4 * n), linkJointAxis=links["axis"], physicsClientId=c)
-        self._joints = list(range(4 * n))
+            linkOrientations=[[0, 0, 0, 1]] * count, linkInertialFramePositions=links["inertial"],
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * count, linkParentIndices=links["parent"],
+            linkJointTypes=[pb.JOINT_REVOLUTE] * count, linkJointAxis=links["axis"], physicsClientId=c)
+        joints = list(range(count))
         # Arms never touch each other and nothing else is in the scene: no collision detection.
-        for link in [-1, *self._joints]:
-            pb.setCollisionFilterGroupMask(self._body, link, 0, 0, physicsClientId=c)
-            pb.changeDynamics(self._body, link, linearDamping=0.0, angularDamping=0.05,
+        for link in [-1, *joints]:
+            pb.setCollisionFilterGroupMask(body, link, 0, 0, physicsClientId=c)
+            pb.changeDynamics(body, link, linearDamping=0.0, angularDamping=0.05,
                               maxJointVelocity=MAX_JOINT_SPEED, physicsClientId=c)
-        for ring in self._joints[0::2]:
-            pb.changeDynamics(self._body, ring, localInertiaDiagonal=[_RING_INERTIA] * 3, physicsClientId=c)
+        for ring in joints[0::2]:
+            pb.changeDynamics(body, ring, localInertiaDiagonal=[_RING_INERTIA] * 3, physicsClientId=c)
         # Joints come with a velocity motor that would brake them; switch it off for torque control.
-        pb.setJointMotorControlArray(self._body, self._joints, pb.VELOCITY_CONTROL,
-                                     forces=[0.0] * (4 * n), physicsClientId=c)
-        self._segments = [*self._joints[1::4], *self._joints[3::4]]  # uppers, then forearms
-        self._forearms = self._joints[3::4]
-        self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
+        pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * count, physicsClientId=c)
+        return body
 
     # -- the episode ---------------------------------------------------------------------------
 
@@ -252,8 +275,9 @@ class ReacherEnv:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         n = self.num_arms
-        zeros = [[0.0]] * (4 * n)
-        pb.resetJointStatesMultiDof(self._body, self._joints, zeros, zeros, physicsClientId=self._client)
+        for body, joints in zip(self._bodies, self._joints):
+            zeros = [[0.0]] * len(joints)
+            pb.resetJointStatesMultiDof(body, joints, zeros, zeros, physicsClientId=self._client)
         start = self._rng.uniform(0.0, 360.0, n)  # degrees
         self._goal_rate = self._rng.uniform(-self.goal_speed, self.goal_speed, n)  # degrees per physics step
         # The goals' whole paths, relative to the shoulders, one row per physics step of the episode.
@@ -275,11 +299,14 @@ class ReacherEnv:
             raise RuntimeError(f"the episode ended after {self.max_steps} steps: call reset() to start another")
         actions = np.clip(self._check_actions(actions), -1.0, 1.0)
         torques = (MAX_TORQUE * np.einsum("nij,nj->ni", self.torque_map(), actions)).ravel().tolist()
-        body, joints, c, substeps = self._body, self._joints, self._client, PHYSICS_STEPS_PER_STEP
+        per_body = [(body, joints, torques[part]) for body, joints, part in
+                    zip(self._bodies, self._joints, self._torque_slices)]
+        c, substeps = self._client, PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
         for k in range(substeps):
             # PyBullet clears motor torques after every physics step: apply them each time.
-            pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=torques, physicsClientId=c)
+            for body, joints, forces in per_body:
+                pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=forces, physicsClientId=c)
             pb.stepSimulation(physicsClientId=c)
             if k < substeps - 1:  # the last physics step's hand comes with the full state read below
                 hands[k] = self._hand_positions()
@@ -337,9 +364,9 @@ class ReacherEnv:
 
     def _hand_positions(self) -> np.ndarray:
         """Hand centres relative to the shoulders, (num_arms, 3), from a read of the forearms alone."""
-        states = pb.getLinkStates(self._body, self._forearms, computeForwardKinematics=1,
-                                  physicsClientId=self._client)
-        return self._hand_from_forearm(np.array([s[0] + s[4] for s in states]))
+        per_body = [pb.getLinkStates(body, links, computeForwardKinematics=1, physicsClientId=self._client)
+                    for body, links in zip(self._bodies, self._forearm_links)]
+        return self._hand_from_forearm(np.array([s[0] + s[4] for states in per_body for s in states]))
 
     def _hand_from_forearm(self, forearm: np.ndarray) -> np.ndarray:
         """The hand lies as far beyond the forearm's centre (columns 0-2) as the elbow (columns
@@ -350,9 +377,13 @@ class ReacherEnv:
         """World state of every segment, (2 * num_arms, 16): uppers, then forearms; per row the
         centre, quaternion x y z w, angular velocity, velocity, and joint-side end."""
         # Without computeForwardKinematics PyBullet returns the poses of one physics step ago.
-        states = pb.getLinkStates(self._body, self._segments, computeLinkVelocity=1,
-                                  computeForwardKinematics=1, physicsClientId=self._client)
-        return np.array([s[0] + s[1] + s[7] + s[6] + s[4] for s in states])
+        per_body = [pb.getLinkStates(body, links, computeLinkVelocity=1, computeForwardKinematics=1,
+                                     physicsClientId=self._client)
+                    for body, links in zip(self._bodies, self._segment_links)]
+        if len(per_body) > 1:  # each body lists its uppers, then its forearms: put all uppers first
+            per_body = [[s for states in per_body for s in states[:len(states) // 2]]
+                        + [s for states in per_body for s in states[len(states) // 2:]]]
+        return np.array([s[0] + s[1] + s[7] + s[6] + s[4] for s in per_body[0]])
 
     def _observe(self, segments: np.ndarray, hand: np.ndarray) -> np.ndarray:
         """The (num_arms, 33) float32 observation, laid out as OBSERVATION_LAYOUT says."""
@@ -370,7 +401,8 @@ class ReacherEnv:
     def joint_states(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint angles (rad) and speeds (rad/s), each (num_arms, 4) in action order: the arms' model."""
         self._check_open()
-        states = pb.getJointStates(self._body, self._joints, physicsClientId=self._client)
+        states = [state for body, joints in zip(self._bodies, self._joints)
+                  for state in pb.getJointStates(body, joints, physicsClientId=self._client)]
         q = np.array([s[0] for s in states]).reshape(self.num_arms, 4)
         qd = np.array([s[1] for s in states]).reshape(self.num_arms, 4)
         return q, qd
@@ -378,8 +410,11 @@ class ReacherEnv:
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Joint torques (num_arms, 4) that give accelerations `qdd` at angles `q` and speeds `qd`."""
         self._check_open()
-        tau = pb.calculateInverseDynamics(self._body, np.ravel(q).tolist(), np.ravel(qd).tolist(),
-                                          np.ravel(qdd).tolist(), physicsClientId=self._client)
+        tau = []
+        for i, body in enumerate(self._bodies):
+            arms = slice(ARMS_PER_BODY * i, ARMS_PER_BODY * (i + 1))
+            tau += pb.calculateInverseDynamics(body, *(np.ravel(x[arms]).tolist() for x in (q, qd, qdd)),
+                                               physicsClientId=self._client)
         return np.reshape(tau, (self.num_arms, 4))
 
     # -- pictures and lifetime -----------------------------------------------------------------
@@ -588,13 +623,15 @@ def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 
             for _ in range(steps):
                 env.step(actions)
 
-        torques = (actions * MAX_TORQUE).ravel().tolist()
+        torques = [(actions[ARMS_PER_BODY * i:ARMS_PER_BODY * (i + 1)] * MAX_TORQUE).ravel().tolist()
+                   for i in range(len(env._bodies))]
 
         def run_bare() -> None:
             env.reset()
             for _ in range(steps * PHYSICS_STEPS_PER_STEP):
-                pb.setJointMotorControlArray(env._body, env._joints, pb.TORQUE_CONTROL, forces=torques,
-                                             physicsClientId=env._client)
+                for body, joints, forces in zip(env._bodies, env._joints, torques):
+                    pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=forces,
+                                                 physicsClientId=env._client)
                 pb.stepSimulation(physicsClientId=env._client)
 
         env_seconds = _best_time(run_env, repeats)
@@ -680,7 +717,8 @@ class ReplayBuffer:
         for name, array in given.items():
             if arms < 1 or array.shape != expected[name]:
                 raise ValueError(f"{name} must have shape {expected[name]} (one row per arm), got {array.shape}")
-        index = (self._next + np.arange(arms)) % self.capacity
+        end = self._next + arms
+        index = slice(self._next, end) if end <= self.capacity else np.arange(self._next, end) % self.capacity
         for name, array in given.items():
             getattr(self, name)[index] = array
         self._next = (self._next + arms) % self.capacity
@@ -1144,10 +1182,23 @@ class DDPGConfig:
     """Environment steps between learning phases."""
     learn_times: int = 1
     """Learning updates per learning phase (seeds/004 used 10 every 20 steps)."""
+    learn_slowdown: int | None = 10
+    """Every this many episodes, learn half as often (learn_every doubles, up to learn_every_max):
+    updates matter most while the buffer is small, and cost most once the policy is good. None: never."""
+    learn_every_max: int = 16
+    """The largest learn_every that learn_slowdown reaches."""
     grad_clip: float | None = 1.0
     """Largest L2 norm of the critic's gradient per update; None for no clipping."""
     warmup_steps: int = 1000
     """Environment steps at the start with uniform random actions and no learning."""
+    twin_critics: bool = False
+    """TD3's clipped double Q: two critics, and the TD target takes the smaller of their targets."""
+    target_noise: float = 0.0
+    """TD3's target policy smoothing: std of the Gaussian noise on the target actor's actions (0: off)."""
+    target_noise_clip: float = 0.5
+    """Largest size of that target noise."""
+    policy_delay: int = 1
+    """TD3's delayed policy updates: the actor and the targets learn once per this many critic updates."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, allowed: str) -> None:
@@ -1159,7 +1210,8 @@ class DDPGConfig:
             need(isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1,
                  field, "a positive integer")
 
-        for field in ("buffer_size", "batch_size", "n_step", "learn_every", "learn_times"):
+        for field in ("buffer_size", "batch_size", "n_step", "learn_every", "learn_times", "policy_delay",
+                      "learn_every_max"):
             positive_int(field)
         need(isinstance(self.warmup_steps, (int, np.integer)) and self.warmup_steps >= 0, "warmup_steps",
              "an integer >= 0")
@@ -1180,6 +1232,12 @@ class DDPGConfig:
         need(0.0 < self.noise_decay <= 1.0, "noise_decay", "in (0, 1]")
         need(self.noise_sigma_min >= 0, "noise_sigma_min", ">= 0")
         need(self.grad_clip is None or self.grad_clip > 0, "grad_clip", "None or > 0")
+        need(self.learn_slowdown is None or (isinstance(self.learn_slowdown, (int, np.integer))
+                                             and not isinstance(self.learn_slowdown, bool) and self.learn_slowdown >= 1),
+             "learn_slowdown", "None or a positive integer")
+        need(isinstance(self.twin_critics, bool), "twin_critics", "True or False")
+        need(self.target_noise >= 0, "target_noise", ">= 0")
+        need(self.target_noise_clip > 0, "target_noise_clip", "> 0")
 
 
 class DDPGAgent:
@@ -1196,22 +1254,30 @@ class DDPGAgent:
         self.config = config = DDPGConfig() if config is None else config
         self.obs_size, self.action_size, self.num_arms = obs_size, action_size, num_arms
         # Every random draw comes from a generator of this agent's, each seeded from `seed`.
-        seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(5)]
+        seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(7)]
         nets = dict(batch_norm=config.batch_norm, obs_scale=obs_scale)
         self.actor_local = Actor(obs_size, action_size, config.actor_hidden, seed=seeds[0], **nets)
         self.actor_target = Actor(obs_size, action_size, config.actor_hidden, seed=seeds[0], **nets)
         self.critic_local = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[1], **nets)
         self.critic_target = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[1], **nets)
-        hard_update(self.actor_local, self.actor_target)
-        hard_update(self.critic_local, self.critic_target)
-        # fused: one kernel per step for all parameters instead of a loop over them
-        self.actor_optimizer = torch.optim.Adam(self.actor_local.parameters(), lr=config.lr_actor, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic_local.parameters(), lr=config.lr_critic,
-                                                 weight_decay=config.weight_decay, fused=True)
+        critics = [(self.critic_local, self.critic_target)]
+        if config.twin_critics:  # TD3: a second critic, initialised differently
+            self.critic_local_2 = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[5], **nets)
+            self.critic_target_2 = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[5], **nets)
+            critics.append((self.critic_local_2, self.critic_target_2))
+        for local, target in [(self.actor_local, self.actor_target), *critics]:
+            hard_update(local, target)
         self._actor_params = list(self.actor_local.parameters())
-        self._critic_params = list(self.critic_local.parameters())
-        self._targets = [_paired_tensors(self.critic_local, self.critic_target),
-                         _paired_tensors(self.actor_local, self.actor_target)]
+        self._critic_params = [p for local, _ in critics for p in local.parameters()]
+        # fused: one kernel per step for all parameters instead of a loop over them
+        self.actor_optimizer = torch.optim.Adam(self._actor_params, lr=config.lr_actor, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self._critic_params, lr=config.lr_critic,
+                                                 weight_decay=config.weight_decay, fused=True)
+        # Every target with its local network, paired once: one soft update moves them all.
+        pairs = [_paired_tensors(local, target) for local, target in [*critics, (self.actor_local, self.actor_target)]]
+        self._targets = tuple([x for pair in pairs for x in pair[i]] for i in range(3))
+        self._target_rng = _generator(seeds[6])  # for target policy smoothing
+        self._last_actor_loss = 0.0
         self.buffer = ReplayBuffer(config.buffer_size, obs_size, action_size, seed=seeds[2])
         shape = (num_arms, action_size)
         if config.noise == "ou":
@@ -1223,14 +1289,23 @@ class DDPGAgent:
         self.steps = 0  # environment steps seen by `step`
         self.updates = 0  # learning updates done
         self.episodes = 0  # calls of `reset`
+        self.learn_every = self._learn_every(0)  # steps between learning phases, this episode
 
     def reset(self) -> None:
         """Start an episode: restart the noise process at its mean and set its decayed scale."""
         c = self.config
         self.noise.sigma = max(c.noise_sigma_min, c.noise_sigma * c.noise_decay ** self.episodes)
+        self.learn_every = self._learn_every(self.episodes)
         self.noise.reset()
         self._recent.clear()  # n-step windows do not reach across episodes
         self.episodes += 1
+
+    def _learn_every(self, episode: int) -> int:
+        """Environment steps between learning phases in episode `episode` (counted from 0)."""
+        c = self.config
+        if c.learn_slowdown is None:
+            return c.learn_every
+        return max(c.learn_every, min(c.learn_every_max, c.learn_every * 2 ** (episode // c.learn_slowdown)))
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise."""
@@ -1268,7 +1343,7 @@ class DDPGAgent:
                 alive &= ~done
             self.buffer.add(first_obs, first_actions, ret, next_obs, ~alive)
         self.steps += 1
-        if self.steps <= c.warmup_steps or len(self.buffer) < c.batch_size or self.steps % c.learn_every:
+        if self.steps <= c.warmup_steps or len(self.buffer) < c.batch_size or self.steps % self.learn_every:
             return None
         losses = None
         for _ in range(c.learn_times):
@@ -1285,28 +1360,36 @@ class DDPGAgent:
         c = self.config
         obs, actions, rewards, next_obs, terminated = batch
         with torch.no_grad():
-            next_q = self.critic_target(next_obs, self.actor_target(next_obs)).squeeze(1)
+            next_actions = self.actor_target(next_obs)
+            if c.target_noise > 0:  # TD3: smooth the target over nearby actions
+                noise = torch.randn(next_actions.shape, generator=self._target_rng) * c.target_noise
+                next_actions = (next_actions + noise.clamp(-c.target_noise_clip, c.target_noise_clip)).clamp(-1, 1)
+            next_q = self.critic_target(next_obs, next_actions).squeeze(1)
+            if c.twin_critics:  # TD3: the smaller of two estimates counters the critic's optimism
+                next_q = torch.minimum(next_q, self.critic_target_2(next_obs, next_actions).squeeze(1))
             # Only a real terminal state stops bootstrapping; the time limit does not.
             target = td_target(rewards, next_q, terminated, c.gamma**c.n_step)
         q = self.critic_local(obs, actions).squeeze(1)
         critic_loss = F.mse_loss(q, target)
+        if c.twin_critics:
+            critic_loss = critic_loss + F.mse_loss(self.critic_local_2(obs, actions).squeeze(1), target)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         if c.grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, c.grad_clip, foreach=True)
         self.critic_optimizer.step()
-
-        actor_loss = -self.critic_local(obs, self.actor_local(obs)).mean()
-        # Gradients for the actor's parameters only: the critic is not being trained here.
-        actor_params = self._actor_params
-        for param, grad in zip(actor_params, torch.autograd.grad(actor_loss, actor_params)):
-            param.grad = grad
-        self.actor_optimizer.step()
-
-        for paired in self._targets:  # soft_update of both targets, with their tensors paired once
-            _polyak(paired, c.tau)
         self.updates += 1
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item()}
+
+        if self.updates % c.policy_delay == 0:
+            actor_loss = -self.critic_local(obs, self.actor_local(obs)).mean()
+            # Gradients for the actor's parameters only: the critic is not being trained here.
+            actor_params = self._actor_params
+            for param, grad in zip(actor_params, torch.autograd.grad(actor_loss, actor_params)):
+                param.grad = grad
+            self.actor_optimizer.step()
+            _polyak(self._targets, c.tau)  # soft_update of every target, with the tensors paired once
+            self._last_actor_loss = actor_loss.item()
+        return {"critic_loss": critic_loss.item(), "actor_loss": self._last_actor_loss}
 
     # -- checkpoints ---------------------------------------------------------------------------
 
@@ -1320,6 +1403,8 @@ class DDPGAgent:
             "config": dataclasses.asdict(self.config),
             "actor_local": self.actor_local.state_dict(), "actor_target": self.actor_target.state_dict(),
             "critic_local": self.critic_local.state_dict(), "critic_target": self.critic_target.state_dict(),
+            **({"critic_local_2": self.critic_local_2.state_dict(), "critic_target_2": self.critic_target_2.state_dict()}
+               if self.config.twin_critics else {}),
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "noise_state": torch.as_tensor(getattr(self.noise, "state", np.zeros(0))),
@@ -1337,7 +1422,12 @@ class DDPGAgent:
             raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
                              f" this agent has {tuple(sizes)}")
         try:
-            for name in ("actor_local", "actor_target", "critic_local", "critic_target"):
+            names = ["actor_local", "actor_target", "critic_local", "critic_target"]
+            if self.config.twin_critics:
+                names += ["critic_local_2", "critic_target_2"]
+            for name in names:
+                if name not in state:
+                    raise ValueError(f"the checkpoint has no {name}: was it saved with another DDPGConfig?")
                 getattr(self, name).load_state_dict(state[name])
         except RuntimeError as exc:  # torch names the tensors whose shapes differ
             first = str(exc).splitlines()
@@ -1349,6 +1439,7 @@ class DDPGAgent:
         if hasattr(self.noise, "state") and state["noise_state"].shape == self.noise.state.shape:
             self.noise.state = state["noise_state"].numpy().copy()
         self.steps, self.updates, self.episodes = (int(v) for v in state["counters"])
+        self.learn_every = self._learn_every(max(0, self.episodes - 1))
 
     def save(self, path: str | os.PathLike, optimizers: bool = True) -> None:
         """Write a checkpoint atomically: to a temporary file first, then renamed over `path`."""
@@ -1475,6 +1566,8 @@ class TrainingHistory:
     """Learning updates done."""
     interrupted: bool = False
     """True if training stopped at Ctrl-C."""
+    physics_seconds: float = 0.0
+    """The part of wall_seconds spent in the environment's `step` (over every run when resumed)."""
 
 
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, threshold: float = 30.0,
@@ -1495,6 +1588,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
         raise ValueError(f"the agent is for {agent.num_arms} arms of ({agent.obs_size} obs, {agent.action_size}"
                          f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
     tracker, arm_rows, past_seconds, env_steps = ScoreTracker(threshold, window), [], 0.0, 0
+    physics = [0.0]  # seconds in env.step
     if resume:
         if checkpoint is None:
             raise ValueError("resume=True needs the checkpoint to resume from")
@@ -1506,6 +1600,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
             tracker.add(row)
             arm_rows.append(row)
         past_seconds, env_steps = float(state["wall_seconds"]), int(state["env_steps"])
+        physics[0] = float(state.get("physics_seconds", 0.0))
 
     start = time.perf_counter()
 
@@ -1513,14 +1608,14 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
         scores = np.array(arm_rows).reshape(len(arm_rows), env.num_arms)
         return TrainingHistory(scores, np.array(tracker.episode_scores), np.array(tracker.window_means),
                                tracker.solved_at, past_seconds + time.perf_counter() - start, env_steps,
-                               agent.updates, interrupted)
+                               agent.updates, interrupted, physics[0])
 
     def save() -> None:
         if checkpoint is not None:
             run = history()
             _atomic_torch_save({"format": "reacher_lib.training/1", "agent": agent.state_dict(),
                                 "arm_scores": torch.as_tensor(run.arm_scores), "wall_seconds": run.wall_seconds,
-                                "env_steps": run.env_steps}, checkpoint)
+                                "env_steps": run.env_steps, "physics_seconds": run.physics_seconds}, checkpoint)
 
     bar = tqdm(total=max_episodes, initial=tracker.episodes, disable=not progress, unit="episode")
     try:
@@ -1530,7 +1625,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
             arm_scores = np.zeros(env.num_arms)
             for _ in range(env.max_steps):
                 actions = agent.act(obs)
+                physics_start = time.perf_counter()
                 next_obs, reward, terminated, truncated, _ = env.step(actions)
+                physics[0] += time.perf_counter() - physics_start
                 losses = agent.step(obs, actions, reward, next_obs, terminated)
                 if losses is not None and not all(math.isfinite(v) for v in losses.values()):
                     kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
@@ -1555,6 +1652,129 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
         bar.close()
     save()
     return history()
+
+
+# -- where the time goes -------------------------------------------------------------------------
+
+
+def _timed_steps(env: ReacherEnv, agent: DDPGAgent, steps: int) -> dict[str, float]:
+    """Seconds spent in physics (env.step), acting, storing and learning over `steps` steps of the
+    training loop, resetting the episode when it ends."""
+    seconds = dict.fromkeys(("physics", "act", "store", "learn"), 0.0)
+    learn = agent.learn
+
+    def timed_learn(batch: Batch) -> dict[str, float]:
+        start = time.perf_counter()
+        losses = learn(batch)
+        seconds["learn"] += time.perf_counter() - start
+        return losses
+
+    agent.learn = timed_learn  # this agent only, for the measurement
+    try:
+        obs = None
+        for _ in range(steps):
+            if obs is None:
+                obs, _ = env.reset()
+                agent.reset()
+            t0 = time.perf_counter()
+            actions = agent.act(obs)
+            t1 = time.perf_counter()
+            next_obs, reward, terminated, truncated, _ = env.step(actions)
+            t2 = time.perf_counter()
+            agent.step(obs, actions, reward, next_obs, terminated)
+            t3 = time.perf_counter()
+            seconds["act"] += t1 - t0
+            seconds["physics"] += t2 - t1
+            seconds["store"] += t3 - t2  # learning included; taken out below
+            obs = None if (terminated | truncated).all() else next_obs
+    finally:
+        del agent.learn
+    seconds["store"] -= seconds["learn"]
+    return seconds
+
+
+def benchmark_learner(config: DDPGConfig | None = None, updates: int = 300, repeats: int = 3) -> dict:
+    """Learning updates per second and the time of one `act` for 20 arms, at `config` (the default)."""
+    config = DDPGConfig() if config is None else config
+    rng = np.random.default_rng(0)
+    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 20, config, seed=0,
+                      obs_scale=OBSERVATION_SCALE)
+    agent.steps = config.warmup_steps  # past the warm-up: act uses the actor
+    for _ in range(max(1, config.batch_size // 20 + 1)):
+        agent.buffer.add(rng.normal(size=(20, 33)), rng.uniform(-1, 1, (20, 4)), rng.uniform(0, 0.04, 20),
+                         rng.normal(size=(20, 33)), np.zeros(20, dtype=bool))
+    batches = [agent.buffer.sample(config.batch_size) for _ in range(updates)]
+    update_seconds = _best_time(lambda: [agent.learn(b) for b in batches], repeats) / updates
+    obs = rng.normal(size=(20, 33)).astype(np.float32)
+    act_seconds = _best_time(lambda: [agent.act(obs) for _ in range(1000)], repeats) / 1000
+    sample_seconds = _best_time(lambda: [agent.buffer.sample(config.batch_size) for _ in range(1000)], repeats) / 1000
+    return {"updates_per_second": 1 / update_seconds, "update_ms": 1e3 * update_seconds,
+            "sample_ms": 1e3 * sample_seconds, "act_ms": 1e3 * act_seconds, "torch_threads": torch.get_num_threads()}
+
+
+def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_steps: int = MAX_STEPS) -> dict:
+    """The training loop's time split into physics, acting, storing and learning, for the warm-up,
+    the first learning episode (the most updates) and a late one (the fewest, once learn_slowdown
+    has slowed learning to its floor); and what 100 episodes (the fewest that can solve) cost."""
+    config = DDPGConfig() if config is None else config
+
+    def split(seconds: dict[str, float], updates: int) -> dict:
+        total = sum(seconds.values())
+        return {"episode_seconds": total, **{f"{k}_seconds": v for k, v in seconds.items()},
+                "physics_share": seconds["physics"] / total if total else 0.0, "updates": updates}
+
+    with ReacherEnv(20, seed=seed, max_steps=max_steps) as env:
+        agent = DDPGAgent.for_env(env, config, seed=seed)
+        warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
+        warmup = split(_timed_steps(env, agent, warmup_episodes * env.max_steps), 0)
+        before = agent.updates
+        early = split(_timed_steps(env, agent, env.max_steps), agent.updates - before)
+        agent.episodes = slowest = max(range(100), key=lambda e: (agent._learn_every(e), -e))
+        before = agent.updates
+        late = split(_timed_steps(env, agent, env.max_steps), agent.updates - before)
+    # 100 episodes: the warm-up, then per episode the late one's cost without learning, plus its updates
+    per_update = early["learn_seconds"] / max(early["updates"], 1)
+    base = late["episode_seconds"] - late["learn_seconds"]
+    updates = [env.max_steps // agent._learn_every(e) * config.learn_times for e in range(warmup_episodes, 100)]
+    seconds = warmup["episode_seconds"] * warmup_episodes + base * len(updates) + per_update * sum(updates)
+    physics = warmup["physics_seconds"] * warmup_episodes + late["physics_seconds"] * len(updates)
+    scale = MAX_STEPS / max_steps
+    return {"warmup": warmup, "early": early, "late": late, "late_episode": slowest + 1,
+            "updates_for_100_episodes": sum(updates), "minutes_for_100_episodes": scale * seconds / 60,
+            "physics_share_for_100_episodes": physics / seconds}
+
+
+def benchmark_scaling(arm_counts: tuple[int, ...] = (1, 5, 20, 50, 100), steps: int = 200) -> list[dict]:
+    """The cost of a 1000-step episode for each number of arms: the environment, and the learner
+    (acting, storing and the 1000 updates), measured over `steps` steps and scaled up."""
+    rows = []
+    for n in arm_counts:
+        with ReacherEnv(n, seed=0) as env:
+            agent = DDPGAgent.for_env(env, DDPGConfig(warmup_steps=0, learn_slowdown=None), seed=0)
+            _timed_steps(env, agent, math.ceil(2 * agent.config.batch_size / n) + agent.config.n_step)  # to learn from
+            seconds = _timed_steps(env, agent, steps)
+        scale = MAX_STEPS / steps
+        rows.append({"num_arms": n, "env_episode_seconds": scale * seconds["physics"],
+                     "learner_episode_seconds": scale * (seconds["act"] + seconds["store"] + seconds["learn"]),
+                     "arm_steps_per_second": steps * n / seconds["physics"]})
+    return rows
+
+
+def plot_scaling(rows: list[dict], ax=None):
+    """Seconds per 1000-step episode against the number of arms, environment and learner apart."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 3.6))
+    arms = [r["num_arms"] for r in rows]
+    ax.plot(arms, [r["env_episode_seconds"] for r in rows], "o-", label="environment (physics and reads)")
+    ax.plot(arms, [r["learner_episode_seconds"] for r in rows], "s-", label="learner (act, store, 1000 updates)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(arms, [str(a) for a in arms])
+    ax.set_xlabel("arms")
+    ax.set_ylabel("seconds per episode")
+    ax.legend()
+    ax.grid(alpha=0.3, which="both")
+    return ax
 
 
 # ---------------------------------------------------------------------------
@@ -1637,7 +1857,255 @@ def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), ax=None)
 
 
 # ---------------------------------------------------------------------------
-# 9. The command line
+# 9. Using it from other code: the course's UnityEnvironment, and Gymnasium
+# ---------------------------------------------------------------------------
+
+BRAIN_NAME = "ReacherBrain"
+
+
+@dataclass(frozen=True)
+class BrainParameters:
+    """What the old `env.brains[brain_name]` described: the sizes of one arm's inputs and outputs."""
+
+    brain_name: str = BRAIN_NAME
+    vector_observation_space_size: int = ReacherEnv.observation_size
+    num_stacked_vector_observations: int = 1
+    vector_observation_space_type: str = "continuous"
+    vector_action_space_size: int = ReacherEnv.action_size
+    vector_action_space_type: str = "continuous"
+    vector_action_descriptions: tuple[str, ...] = ("", "", "", "")
+    number_visual_observations: int = 0
+    camera_resolutions: tuple = ()
+
+    def __str__(self) -> str:
+        return (f"Unity brain name: {self.brain_name}\n"
+                f"        Number of Visual Observations (per agent): {self.number_visual_observations}\n"
+                f"        Vector Observation space type: {self.vector_observation_space_type}\n"
+                f"        Vector Observation space size (per agent): {self.vector_observation_space_size}\n"
+                f"        Number of stacked Vector Observation: {self.num_stacked_vector_observations}\n"
+                f"        Vector Action space type: {self.vector_action_space_type}\n"
+                f"        Vector Action space size (per agent): {self.vector_action_space_size}")
+
+
+@dataclass
+class BrainInfo:
+    """What the old `env.reset(...)[brain_name]` and `env.step(...)[brain_name]` returned.
+
+    vector_observations (n, 33) float32; rewards, local_done and max_reached are lists with one
+    entry per arm; `max_reached` says the episode ended at the time limit (always, here).
+    """
+
+    vector_observations: np.ndarray
+    rewards: list[float]
+    local_done: list[bool]
+    max_reached: list[bool]
+    agents: list[int]
+    previous_vector_actions: np.ndarray
+
+
+class UnityEnvironment:
+    """A drop-in for `unityagents.UnityEnvironment` on the Reacher: change the import, keep the code.
+
+        from reacher_lib import UnityEnvironment   # was: from unityagents import UnityEnvironment
+        env = UnityEnvironment(file_name="Reacher.app")   # the file is not needed, and ignored
+        brain_name = env.brain_names[0]
+        env_info = env.reset(train_mode=True)[brain_name]
+        env_info = env.step(actions)[brain_name]   # actions (20, 4), flat (80,), or a list
+
+    The old constructor's arguments are accepted; `seed` seeds the goals. After the episode's 1000th
+    step every `local_done` is True; a `step` after that starts a new episode, as Unity's agents
+    did, though course loops call `reset` themselves. `num_agents` and `max_steps` are new.
+    """
+
+    def __init__(self, file_name: str | None = None, worker_id: int = 0, base_port: int = 5005,
+                 curriculum=None, seed: int = 0, docker_training: bool = False, no_graphics: bool = True,
+                 *, num_agents: int = 20, max_steps: int = MAX_STEPS) -> None:
+        if file_name is not None:
+            print(f"reacher_lib: no Unity binary is needed, {file_name!r} is ignored: the Reacher runs in PyBullet")
+        if curriculum is not None:
+            raise ValueError("curriculum files are not supported: the Reacher has no lessons")
+        self._env = ReacherEnv(num_agents, seed=seed, max_steps=max_steps)
+        self._agents = list(range(num_agents))
+        self._previous = np.zeros((num_agents, ReacherEnv.action_size), dtype=np.float32)
+        self._ended = True
+        self.academy_name = "Academy"
+        self.brain_names = [BRAIN_NAME]
+        self.external_brain_names = [BRAIN_NAME]
+        self.brains = {BRAIN_NAME: BrainParameters()}
+        self.number_brains = self.number_external_brains = 1
+
+    @property
+    def reacher(self) -> ReacherEnv:
+        """The ReacherEnv underneath, for `render()` and the rest of reacher_lib."""
+        return self._env
+
+    def reset(self, train_mode: bool = True, config: dict | None = None, lesson=None) -> dict[str, BrainInfo]:
+        """Start an episode. `train_mode` is accepted and changes nothing (there is no window to
+        slow down for); `config` may set "goal_speed", the largest goal speed in degrees per
+        physics step (1.0 by default), as the Reacher's reset parameter did."""
+        config = dict(config or {})
+        unknown = sorted(set(config) - {"goal_speed"})
+        if unknown:
+            raise ValueError(f"unsupported reset parameters {unknown}: only 'goal_speed' is reproduced")
+        if "goal_speed" in config:
+            if not float(config["goal_speed"]) >= 0:
+                raise ValueError(f"goal_speed must be >= 0, got {config['goal_speed']!r}")
+            self._env.goal_speed = float(config["goal_speed"])
+        obs, _ = self._env.reset()
+        self._ended = False
+        self._previous[:] = 0.0
+        n = self._env.num_arms
+        return {BRAIN_NAME: self._info(obs, [0.0] * n, [False] * n)}
+
+    def step(self, vector_action=None, memory=None, text_action=None) -> dict[str, BrainInfo]:
+        """Apply one action per arm for one step (4 physics steps): (n, 4), flat (n * 4,), a nested
+        list, or {brain_name: actions}."""
+        if isinstance(vector_action, dict):
+            if set(vector_action) != {BRAIN_NAME}:
+                raise ValueError(f"actions by brain must be keyed by {BRAIN_NAME!r}, got {sorted(vector_action)}")
+            vector_action = vector_action[BRAIN_NAME]
+        if memory is not None or text_action is not None:
+            raise ValueError("memories and text actions are not supported: the Reacher takes vector actions only")
+        n, size = self._env.num_arms, self._env.action_size
+        if vector_action is None:
+            raise ValueError(f"step needs actions: an array of shape ({n}, {size}) or ({n * size},)")
+        try:
+            actions = np.asarray(vector_action, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"actions must be numbers, shaped ({n}, {size}) or ({n * size},): {exc}") from None
+        if actions.size != n * size or actions.ndim > 2:
+            raise ValueError(f"actions must have shape ({n}, {size}) or ({n * size},), got {actions.shape}")
+        actions = actions.reshape(n, size)
+        if self._ended:
+            self._env.reset()  # Unity's agents started over by themselves after their last step
+        obs, reward, terminated, truncated, _ = self._env.step(actions)
+        self._previous[:] = actions
+        done = terminated | truncated
+        self._ended = bool(done.all())
+        return {BRAIN_NAME: self._info(obs, reward.tolist(), done.tolist(), truncated.tolist())}
+
+    def _info(self, obs: np.ndarray, rewards: list, done: list, max_reached: list | None = None) -> BrainInfo:
+        return BrainInfo(obs, rewards, done, list(done) if max_reached is None else max_reached,
+                         list(self._agents), self._previous.copy())
+
+    def close(self) -> None:
+        """Close the environment. Closing twice is harmless."""
+        self._env.close()
+
+    def __str__(self) -> str:
+        return (f"Unity Academy name: {self.academy_name} (reacher_lib, PyBullet)\n"
+                f"        Number of Brains: {self.number_brains}\n"
+                f"        Number of External Brains : {self.number_external_brains}\n"
+                f"{self.brains[BRAIN_NAME]}")
+
+
+class ReacherVectorEnv(gymnasium.vector.VectorEnv):
+    """The arms as a Gymnasium vector environment: one sub-environment per arm, stepped together.
+
+    observations (num_envs, 33) float32, actions (num_envs, 4) in [-1, 1], rewards (num_envs,).
+    All arms end together after `max_steps` (truncated, never terminated). Autoreset is
+    Gymnasium's default, next-step: the `step` after the last one ignores its actions, starts a new
+    episode and returns its first observations, zero rewards and no ends.
+    """
+
+    metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"],
+                "render_fps": 12.5}
+
+    def __init__(self, num_envs: int = 20, *, render_mode: str | None = None, goal_radius: float = 3.5,
+                 goal_speed: float = 1.0, max_steps: int = MAX_STEPS) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self._env = ReacherEnv(num_envs, goal_radius=goal_radius, goal_speed=goal_speed,
+                               render_mode=render_mode, max_steps=max_steps)
+        self.num_envs = self._env.num_arms
+        self.render_mode = render_mode
+        self.single_observation_space = _observation_space(self._env.goal_speed)
+        self.single_action_space = gymnasium.spaces.Box(-1.0, 1.0, (ReacherEnv.action_size,), np.float32)
+        self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self._autoreset = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start an episode for every arm; an integer `seed` makes it (and the episodes after) repeatable."""
+        if seed is not None and not isinstance(seed, (int, np.integer)):
+            raise ValueError(f"seed must be an integer or None (one scene holds all arms), got {seed!r}")
+        super().reset(seed=seed)
+        self._autoreset = False
+        return self._env.reset(seed=seed)
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        if self._autoreset:
+            obs, info = self._env.reset()
+            self._autoreset = False
+            ends = np.zeros(self.num_envs, dtype=bool)
+            return obs, np.zeros(self.num_envs), ends, ends.copy(), info
+        obs, reward, terminated, truncated, info = self._env.step(actions)
+        self._autoreset = bool((terminated | truncated).any())  # every arm ends at the same step
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """One picture of all the arms (they share one scene), with render_mode='rgb_array'."""
+        return self._env.render() if self.render_mode == "rgb_array" else None
+
+    def close_extras(self, **kwargs) -> None:
+        self._env.close()
+
+
+class ReacherArmEnv(gymnasium.Env):
+    """One arm of the Reacher as a `gymnasium.Env`: `gymnasium.make("reacher_lib/Reacher-v0")`.
+
+    observation (33,) float32, action (4,) in [-1, 1], reward 0 to 0.04 per step, truncated after
+    `max_steps` (1000) steps, never terminated. For many arms at once use `ReacherVectorEnv` or
+    `gymnasium.make_vec("reacher_lib/Reacher-v0", num_envs=20, vectorization_mode="vector_entry_point")`.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 12.5}
+
+    def __init__(self, render_mode: str | None = None, *, goal_radius: float = 3.5, goal_speed: float = 1.0,
+                 max_steps: int = MAX_STEPS) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._env = ReacherEnv(1, goal_radius=goal_radius, goal_speed=goal_speed, render_mode=render_mode,
+                               max_steps=max_steps)
+        self.observation_space = _observation_space(self._env.goal_speed)
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (ReacherEnv.action_size,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)  # seeds self.np_random, from which each episode's goal is drawn
+        obs, info = self._env.reset(seed=int(self.np_random.integers(2**63)))
+        return obs[0], info
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {action.shape}")
+        obs, reward, terminated, truncated, info = self._env.step(action[None])
+        return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), \
+            {"goal_distance": float(info["goal_distance"][0])}
+
+    def render(self) -> np.ndarray | None:
+        return self._env.render() if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        self._env.close()
+
+
+def _observation_space(goal_speed: float) -> gymnasium.spaces.Box:
+    """One arm's observations as a Box: within +-OBSERVATION_BOUND, the goal speed within +-goal_speed."""
+    bound = OBSERVATION_BOUND.copy()
+    bound[-1] = goal_speed
+    return gymnasium.spaces.Box(-bound, bound, dtype=np.float32)
+
+
+GYMNASIUM_ID = "reacher_lib/Reacher-v0"
+if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's reload) registers once
+    gymnasium.register(GYMNASIUM_ID, entry_point="reacher_lib:ReacherArmEnv",
+                       vector_entry_point="reacher_lib:ReacherVectorEnv")
+
+
+# ---------------------------------------------------------------------------
+# 10. The command line
 # ---------------------------------------------------------------------------
 
 
@@ -1648,8 +2116,10 @@ SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "n
 def _cmd_train(args: argparse.Namespace) -> None:
     import resource
 
+    config = DDPGConfig(**dict(args.set))  # a bad value is a ValueError naming the field
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
-    config = DDPGConfig()
     with ReacherEnv(seed=args.seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=args.seed)
         history = train(env, agent, args.max_episodes, checkpoint=os.path.join(args.out, "checkpoint.pt"),
@@ -1668,8 +2138,10 @@ def _cmd_train(args: argparse.Namespace) -> None:
         "solved_at": history.solved_at, "episodes": len(history.episode_scores),
         "final_window_mean": float(history.window_means[-1]), "wall_seconds": round(history.wall_seconds, 1),
         "env_steps": history.env_steps, "updates": history.updates, "interrupted": history.interrupted,
+        "physics_seconds": round(history.physics_seconds, 1),
+        "physics_share": round(history.physics_seconds / max(history.wall_seconds, 1e-9), 3),
         "peak_memory_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "seed": args.seed, "config": dataclasses.asdict(config),
+        "seed": args.seed, "config": dataclasses.asdict(config), "torch_threads": torch.get_num_threads(),
         "command": "python reacher_lib.py " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None,
     }
     with open(os.path.join(args.out, "summary.json"), "w") as f:
@@ -1727,15 +2199,56 @@ def _cmd_baselines(args: argparse.Namespace) -> None:
 
 
 def _cmd_bench(args: argparse.Namespace) -> None:
-    result = benchmark_environment(args.arms, args.steps, args.repeats)
+    result = {"environment": benchmark_environment(args.arms, args.steps, args.repeats),
+              "learner": benchmark_learner(repeats=args.repeats),
+              "training": benchmark_training(),
+              "scaling": benchmark_scaling(tuple(args.scaling))}
+    if args.plot:
+        ax = plot_scaling(result["scaling"])
+        ax.set_title("reacher_lib bench: one episode's cost")
+        ax.figure.savefig(args.plot, dpi=100, bbox_inches="tight")
     if args.json:
         print(json.dumps(result))
         return
-    print(f"environment, {result['num_arms']} arms, best of {args.repeats} runs of {result['steps']} steps:")
-    print(f"  {result['env_steps_per_second']:8.0f} steps/s   {result['arm_steps_per_second']:8.0f} arm-steps/s"
-          f"   {result['episode_seconds']:.2f} s per 1000-step episode")
-    print(f"  bare PyBullet: {result['bare_physics_steps_per_second']:8.0f} physics steps/s;"
-          f" the environment takes {result['env_over_bare']:.2f}x the bare physics time")
+    env, learner, split = result["environment"], result["learner"], result["training"]
+    print(f"environment, {env['num_arms']} arms, best of {args.repeats} runs of {env['steps']} steps:")
+    print(f"  {env['env_steps_per_second']:8.0f} steps/s   {env['arm_steps_per_second']:8.0f} arm-steps/s"
+          f"   {env['episode_seconds']:.2f} s per 1000-step episode")
+    print(f"  bare PyBullet: {env['bare_physics_steps_per_second']:8.0f} physics steps/s;"
+          f" the environment takes {env['env_over_bare']:.2f}x the bare physics time")
+    print(f"learner, default DDPGConfig, {learner['torch_threads']} torch threads:")
+    print(f"  {learner['updates_per_second']:8.0f} updates/s ({learner['update_ms']:.2f} ms each, of which"
+          f" sampling the batch {learner['sample_ms']:.2f} ms);  act for 20 arms {learner['act_ms']:.3f} ms")
+    print("training, default DDPGConfig, seconds per episode:")
+    for name, label in (("warmup", "warm-up"), ("early", "first learning"), ("late", f"episode {split['late_episode']}")):
+        part = split[name]
+        print(f"  {label:15s} {part['episode_seconds']:5.2f} s: physics {part['physics_seconds']:.2f}"
+              f" ({100 * part['physics_share']:2.0f} %), act {part['act_seconds']:.2f}, store {part['store_seconds']:.2f},"
+              f" learn {part['learn_seconds']:.2f} ({part['updates']} updates)")
+    print(f"  100 episodes: {split['minutes_for_100_episodes']:.1f} min, {split['updates_for_100_episodes']:,} updates,"
+          f" physics {100 * split['physics_share_for_100_episodes']:.0f} % of the time")
+    print("scaling, seconds per 1000-step episode:")
+    print("   arms   environment   learner   arm-steps/s")
+    for row in result["scaling"]:
+        print(f"  {row['num_arms']:5d}   {row['env_episode_seconds']:11.2f}   {row['learner_episode_seconds']:7.2f}"
+              f"   {row['arm_steps_per_second']:11.0f}")
+    if args.plot:
+        print(f"plot: {args.plot}")
+
+
+def _config_setting(text: str) -> tuple[str, object]:
+    """FIELD=VALUE for `train --set`: the value read as a Python literal (1, 0.5, None, (64, 64)), else text."""
+    import ast
+
+    field, sep, value = text.partition("=")
+    fields = [f.name for f in dataclasses.fields(DDPGConfig)]
+    if not sep or field not in fields:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE with FIELD one of DDPGConfig's: {', '.join(fields)};"
+                                         f" got {text!r}")
+    try:
+        return field, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return field, value  # a word, such as noise=gaussian
 
 
 def _positive_int(text: str) -> int:
@@ -1757,6 +2270,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
                            "scores.png and summary.json (default: runs/train)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_cmd.add_argument("--set", type=_config_setting, action="append", default=[], metavar="FIELD=VALUE",
+                           help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable)")
+    train_cmd.add_argument("--threads", type=_positive_int, help="torch threads (default: torch's choice)")
     train_cmd.set_defaults(run=_cmd_train)
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
     evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
@@ -1778,17 +2294,26 @@ def build_parser() -> argparse.ArgumentParser:
     baselines.add_argument("--seed", type=int, default=0)
     baselines.add_argument("--json", action="store_true", help="print one JSON object")
     baselines.set_defaults(run=_cmd_baselines)
-    bench = commands.add_parser("bench", help="measure the environment's speed against bare PyBullet")
+    bench = commands.add_parser("bench", help="measure the environment, the learner, training's time split, and scaling")
     bench.add_argument("--arms", type=_positive_int, default=20)
     bench.add_argument("--steps", type=_positive_int, default=1000)
     bench.add_argument("--repeats", type=_positive_int, default=5)
     bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--scaling", type=_positive_int, nargs="+", default=[1, 5, 20, 50, 100], metavar="ARMS",
+                       help="arm counts for the scaling table (default 1 5 20 50 100)")
+    bench.add_argument("--plot", help="save the scaling plot to this PNG file")
     bench.set_defaults(run=_cmd_bench)
     return parser
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "train":
+        try:
+            DDPGConfig(**dict(args.set))
+        except (ValueError, TypeError) as exc:
+            parser.error(f"train --set: {exc}")
     args.run(args)
 
 

@@ -355,3 +355,93 @@ def test_n_step_transitions_sum_discounted_rewards_and_stop_at_a_terminal_step()
     agent.reset()  # a new episode starts a new window
     agent.step(np.zeros((2, 3)), np.zeros((2, 1)), np.ones(2), np.zeros((2, 3)), np.zeros(2))
     assert len(buffer) == 6
+
+
+# -- TD3's options -----------------------------------------------------------------------------
+
+
+def filled_agent(**config):
+    """An agent whose buffer holds 40 transitions and which has not learned yet."""
+    agent = rl.DDPGAgent(33, 4, 4, rl.DDPGConfig(**{**SMALL, "n_step": 1, "warmup_steps": 100, **config}), seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        agent.step(rng.normal(size=(4, 33)), rng.uniform(-1, 1, (4, 4)), rng.random(4), rng.normal(size=(4, 33)),
+                   np.zeros(4))
+    return agent
+
+
+def test_twin_critics_take_the_smaller_target():
+    agent = filled_agent(twin_critics=True, gamma=0.9, lr_critic=1e-9, lr_actor=1e-9, grad_clip=None)
+    batch = agent.buffer.sample(16)
+    with torch.no_grad():
+        next_actions = agent.actor_target(batch.next_obs)
+        q1 = agent.critic_target(batch.next_obs, next_actions).squeeze(1)
+        q2 = agent.critic_target_2(batch.next_obs, next_actions).squeeze(1)
+        assert not torch.allclose(q1, q2)  # two differently initialised critics
+        target = batch.rewards + 0.9 * torch.minimum(q1, q2)
+        expected = sum(((critic(batch.obs, batch.actions).squeeze(1) - target) ** 2).mean()
+                       for critic in (agent.critic_local, agent.critic_local_2))
+    assert agent.learn(batch)["critic_loss"] == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_policy_delay_updates_the_actor_and_targets_every_nth_update():
+    agent = filled_agent(policy_delay=3)
+    actor_before = [p.clone() for p in agent.actor_local.parameters()]
+    target_before = [p.clone() for p in agent.critic_target.parameters()]
+    for update in range(1, 4):
+        critic_before = [p.clone() for p in agent.critic_local.parameters()]
+        agent.learn(agent.buffer.sample(16))
+        moved = lambda net, before: any(not torch.equal(p, b) for p, b in zip(net.parameters(), before))
+        assert moved(agent.critic_local, critic_before)  # the critic learns every time
+        assert moved(agent.actor_local, actor_before) == (update == 3)
+        assert moved(agent.critic_target, target_before) == (update == 3)
+
+
+def test_target_smoothing_is_seeded_and_changes_the_update():
+    def critic_after(**config):
+        agent = filled_agent(**config)
+        for _ in range(5):
+            agent.learn(agent.buffer.sample(16))
+        return torch.cat([p.flatten() for p in agent.critic_local.parameters()])
+
+    smoothed = critic_after(target_noise=0.2)
+    torch.testing.assert_close(smoothed, critic_after(target_noise=0.2), rtol=0, atol=0)
+    assert not torch.equal(smoothed, critic_after())
+
+
+def test_twin_critic_agent_round_trips_and_refuses_a_single_critic_checkpoint(tmp_path):
+    agent = filled_agent(twin_critics=True)
+    agent.learn(agent.buffer.sample(16))
+    agent.save(tmp_path / "twin.pt")
+    copy = rl.DDPGAgent.from_checkpoint(tmp_path / "twin.pt")
+    for a, b in zip(agent.critic_target_2.parameters(), copy.critic_target_2.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    filled_agent().save(tmp_path / "single.pt")
+    with pytest.raises(ValueError, match="critic_local_2"):
+        filled_agent(twin_critics=True).load(tmp_path / "single.pt")
+
+
+@pytest.mark.parametrize("field, value", [("policy_delay", 0), ("target_noise", -0.1), ("target_noise_clip", 0.0),
+                                          ("twin_critics", "yes"), ("learn_slowdown", 0), ("learn_every_max", 0)])
+def test_td3_options_reject_bad_values(field, value):
+    with pytest.raises(ValueError, match=f"DDPGConfig.{field}"):
+        rl.DDPGConfig(**{field: value})
+
+
+def test_learn_slowdown_halves_the_update_rate_every_n_episodes_down_to_its_floor(tmp_path):
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**{**SMALL, "learn_slowdown": 2, "learn_every_max": 4}), seed=0)
+    rates = []
+    for _ in range(7):
+        agent.reset()
+        rates.append(agent.learn_every)
+    assert rates == [1, 1, 2, 2, 4, 4, 4]
+    obs = np.zeros((2, 33))
+    for _ in range(40):  # the buffer fills past a batch in 8 steps; then one update every 4 steps
+        agent.step(obs, agent.act(obs), np.zeros(2), obs, np.zeros(2))
+    assert agent.updates == len([s for s in range(1, 41) if s % 4 == 0 and 2 * (s - 2) >= 16])
+    agent.save(tmp_path / "slow.pt")
+    assert rl.DDPGAgent.from_checkpoint(tmp_path / "slow.pt").learn_every == 4  # resumes at the same rate
+    steady = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**{**SMALL, "learn_slowdown": None}), seed=0)
+    for _ in range(30):
+        steady.reset()
+    assert steady.learn_every == 1  # None: the same rate throughout

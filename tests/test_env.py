@@ -258,3 +258,17 @@ def test_actions_are_world_frame_torques_on_the_segments(env):
         obs = env.step(np.tile([0.7, 0.0, 0.0, 0.0], (20, 1)))[0]
     hand = obs[:, rl.OBSERVATION_LAYOUT["hand_position"]]
     assert (hand[:, 1] > 2.0).all() and np.abs(hand[:, 0]).max() < 1e-3  # a push about x swings the arm toward +y
+
+
+def test_more_arms_than_one_body_holds_work_alike():
+    # PyBullet's joint-array calls take fewer than 128 joints: 30 arms are two bodies (25 + 5)
+    env = rl.ReacherEnv(30, seed=0, max_steps=150)
+    assert len(env._bodies) == 2
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (30, 33)
+    np.testing.assert_allclose(obs[:, rl.OBSERVATION_LAYOUT["hand_position"]], [[0, 0, -13]] * 30, atol=1e-9)
+    q, qd = env.joint_states()
+    assert q.shape == qd.shape == (30, 4)
+    scores = rl.evaluate(env, rl.scripted_policy(env), episodes=1, seed=0)[0]
+    assert scores[:25].min() > 1.0 and scores[25:].min() > 1.0  # arms of both bodies reach their goals
+    env.close()

@@ -38,6 +38,10 @@ def test_cli_rejects_bad_arguments_with_a_usage_line():
     assert done.returncode == 2 and "usage:" in done.stderr and "positive integer" in done.stderr
     done = run_cli("train", "--max-episodes", "-3")
     assert done.returncode == 2 and "usage:" in done.stderr
+    done = run_cli("train", "--set", "gamma=2")
+    assert done.returncode == 2 and "usage:" in done.stderr and "DDPGConfig.gamma must be in [0, 1]" in done.stderr
+    done = run_cli("train", "--set", "colour=blue")
+    assert done.returncode == 2 and "FIELD=VALUE" in done.stderr and "n_step" in done.stderr
 
 
 def test_cli_says_in_one_line_when_a_checkpoint_is_missing_or_foreign(tmp_path):
@@ -61,12 +65,15 @@ def test_cli_render_writes_a_gif(tmp_path):
 
 def test_cli_train_writes_its_outputs(tmp_path):
     # two short episodes of the real command: the files and their fields, not the learning
-    done = run_cli("train", "--seed", "3", "--max-episodes", "2", "--out", str(tmp_path), "--quiet", timeout=900)
+    done = run_cli("train", "--seed", "3", "--max-episodes", "2", "--out", str(tmp_path), "--quiet",
+                   "--set", "batch_size=128", "--set", "noise=gaussian", "--threads", "1", timeout=900)
     assert done.returncode == 0, done.stderr
     for name in ("checkpoint.pt", "agent.pt", "scores.csv", "scores.png", "summary.json"):
         assert (tmp_path / name).exists(), name
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["episodes"] == 2 and summary["seed"] == 3 and summary["solved_at"] is None
-    assert summary["config"]["batch_size"] == rl.DDPGConfig().batch_size and summary["wall_seconds"] > 0
+    assert summary["config"]["batch_size"] == 128 and summary["config"]["noise"] == "gaussian"
+    assert summary["config"]["gamma"] == rl.DDPGConfig().gamma and summary["wall_seconds"] > 0
+    assert summary["torch_threads"] == 1 and "--set batch_size=128" in summary["command"]
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert rows[0].startswith("episode,score,window_mean,arm_0") and len(rows) == 3

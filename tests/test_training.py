@@ -1,5 +1,6 @@
 """The solve criterion, the training loop, checkpoints, evaluation and pictures."""
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 import torch
@@ -180,3 +181,43 @@ def test_record_episode_and_gif(tmp_path):
         assert gif.n_frames == 4 and gif.size == (64, 48)
     with pytest.raises(ValueError, match="frames"):
         rl.save_gif([], path)
+
+
+# -- the benchmarks (their output, not their speed: timing is for `python reacher_lib.py bench`) --
+
+
+def test_training_benchmark_splits_the_loop_and_leaves_the_agent_as_it_was():
+    config = rl.DDPGConfig(warmup_steps=40, batch_size=16, actor_hidden=(16, 16), critic_hidden=(16, 16),
+                           learn_slowdown=2, learn_every_max=8)
+    split = rl.benchmark_training(config, max_steps=40)
+    for name, updates in (("warmup", 0), ("early", 40), ("late", 40 // 8)):
+        part = split[name]
+        parts = [part[f"{k}_seconds"] for k in ("physics", "act", "store", "learn")]
+        assert all(p >= 0 for p in parts) and part["physics_seconds"] > 0
+        assert sum(parts) == pytest.approx(part["episode_seconds"])
+        assert 0 < part["physics_share"] < 1 and part["updates"] == updates, name
+    assert split["late_episode"] == 7  # episodes 1, 2 at every step, 3-4 every 2, 5-6 every 4, then every 8
+    assert split["updates_for_100_episodes"] == 40 + 2 * 20 + 2 * 10 + 94 * 5
+    assert 0 < split["physics_share_for_100_episodes"] < 1
+    env = rl.ReacherEnv(2, seed=0, max_steps=30)
+    agent = rl.DDPGAgent.for_env(env, config, seed=0)
+    rl._timed_steps(env, agent, 60)
+    assert "learn" not in vars(agent)  # the timing wrapper is gone again
+    assert agent.updates == 60 - 40  # and it trained as train() would
+
+
+def test_scaling_benchmark_has_a_row_per_arm_count_and_plots():
+    rows = rl.benchmark_scaling((1, 3), steps=10)
+    assert [r["num_arms"] for r in rows] == [1, 3]
+    assert all(r["env_episode_seconds"] > 0 and r["learner_episode_seconds"] > 0 for r in rows)
+    ax = rl.plot_scaling(rows)
+    assert len(ax.lines) == 2 and ax.get_xlabel() == "arms"
+    plt.close(ax.figure)
+
+
+def test_train_reports_the_time_spent_in_physics():
+    env = rl.ReacherEnv(2, seed=0, max_steps=20)
+    agent = rl.DDPGAgent.for_env(env, rl.DDPGConfig(warmup_steps=10, batch_size=8, actor_hidden=(8,),
+                                                    critic_hidden=(8,)), seed=0)
+    history = rl.train(env, agent, 2, progress=False)
+    assert 0 < history.physics_seconds < history.wall_seconds
