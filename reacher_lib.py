@@ -24,6 +24,7 @@ same score scale (0.01 per physics step with the hand in the goal, about 40 per 
 from __future__ import annotations
 
 import argparse
+import ast
 import collections
 import contextlib
 import ctypes
@@ -225,7 +226,7 @@ class ReacherEnv:
         self._joints = [list(range(4 * len(arms))) for arms in groups]  # per body
         self._segment_links = [joints[1::4] + joints[3::4] for joints in self._joints]  # its uppers, its forearms
         self._forearm_links = [joints[3::4] for joints in self._joints]
-        self._torque_slices = [slice(4 * arms.start, 4 * arms.stop) for arms in groups]  # in the flat torques
+        self._arm_slices = [slice(arms.start, arms.stop) for arms in groups]  # each body's rows of an (n, ...) array
         self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
 
     def _build_arms(self, arms: range, upper_col: int, upper_vis: int, fore_col: int, fore_vis: int,
@@ -298,9 +299,9 @@ class ReacherEnv:
         if self._steps >= self.max_steps:
             raise RuntimeError(f"the episode ended after {self.max_steps} steps: call reset() to start another")
         actions = np.clip(self._check_actions(actions), -1.0, 1.0)
-        torques = (MAX_TORQUE * np.einsum("nij,nj->ni", self.torque_map(), actions)).ravel().tolist()
-        per_body = [(body, joints, torques[part]) for body, joints, part in
-                    zip(self._bodies, self._joints, self._torque_slices)]
+        torques = MAX_TORQUE * np.einsum("nij,nj->ni", self.torque_map(), actions)
+        per_body = [(body, joints, torques[arms].ravel().tolist()) for body, joints, arms in
+                    zip(self._bodies, self._joints, self._arm_slices)]
         c, substeps = self._client, PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
         for k in range(substeps):
@@ -411,8 +412,7 @@ class ReacherEnv:
         """Joint torques (num_arms, 4) that give accelerations `qdd` at angles `q` and speeds `qd`."""
         self._check_open()
         tau = []
-        for i, body in enumerate(self._bodies):
-            arms = slice(ARMS_PER_BODY * i, ARMS_PER_BODY * (i + 1))
+        for body, arms in zip(self._bodies, self._arm_slices):
             tau += pb.calculateInverseDynamics(body, *(np.ravel(x[arms]).tolist() for x in (q, qd, qdd)),
                                                physicsClientId=self._client)
         return np.reshape(tau, (self.num_arms, 4))
@@ -623,8 +623,7 @@ def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 
             for _ in range(steps):
                 env.step(actions)
 
-        torques = [(actions[ARMS_PER_BODY * i:ARMS_PER_BODY * (i + 1)] * MAX_TORQUE).ravel().tolist()
-                   for i in range(len(env._bodies))]
+        torques = [(actions[arms] * MAX_TORQUE).ravel().tolist() for arms in env._arm_slices]
 
         def run_bare() -> None:
             env.reset()
@@ -2116,7 +2115,7 @@ SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "n
 def _cmd_train(args: argparse.Namespace) -> None:
     import resource
 
-    config = DDPGConfig(**dict(args.set))  # a bad value is a ValueError naming the field
+    config = args.config
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     os.makedirs(args.out, exist_ok=True)
@@ -2238,8 +2237,6 @@ def _cmd_bench(args: argparse.Namespace) -> None:
 
 def _config_setting(text: str) -> tuple[str, object]:
     """FIELD=VALUE for `train --set`: the value read as a Python literal (1, 0.5, None, (64, 64)), else text."""
-    import ast
-
     field, sep, value = text.partition("=")
     fields = [f.name for f in dataclasses.fields(DDPGConfig)]
     if not sep or field not in fields:
@@ -2311,7 +2308,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.command == "train":
         try:
-            DDPGConfig(**dict(args.set))
+            args.config = DDPGConfig(**dict(args.set))
         except (ValueError, TypeError) as exc:
             parser.error(f"train --set: {exc}")
     args.run(args)
