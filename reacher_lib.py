@@ -82,67 +82,135 @@ with _quiet_c_output():
 #: Where each quantity sits in an arm's 33-float observation, in the original's order.
 #: Positions are relative to the arm's shoulder, velocities are in world axes.
 OBSERVATION_LAYOUT: dict[str, slice] = {
-    "upper_position": slice(0, 3),  # centre of the upper segment
+    "upper_position": slice(0, 3),  # centre of the upper capsule
     "upper_quaternion": slice(3, 7),  # world rotation, x y z w
     "upper_angular_velocity": slice(7, 10),  # rad/s
-    "upper_velocity": slice(10, 13),  # linear velocity of its centre, units/s
-    "forearm_position": slice(13, 16),
+    "upper_velocity": slice(10, 13),  # linear velocity of its centre of mass, units/s
+    "forearm_position": slice(13, 16),  # centre of the forearm capsule
     "forearm_quaternion": slice(16, 20),
     "forearm_angular_velocity": slice(20, 23),
-    "forearm_velocity": slice(23, 26),
+    "forearm_velocity": slice(23, 26),  # of its centre of mass (the hand's mass pulls it out to 4.45)
     "goal_position": slice(26, 29),
     "hand_position": slice(29, 32),  # live; the original's was a constant
     "goal_speed": slice(32, 33),  # degrees per physics step, signed
 }
+SEGMENT_FIELDS = ("position", "quaternion", "angular_velocity", "velocity")  # each segment's 13 floats
 
 #: A typical size of each observation entry, in layout order: positions ~10, speeds ~20, turn
 #: rates ~5, quaternions and the goal speed ~1. Divided by it, a network's inputs are of about unit
 #: size, which it learns from much faster than from raw speeds of 50.
 OBSERVATION_SCALE = np.array([10, 10, 10, 1, 1, 1, 1, 5, 5, 5, 20, 20, 20] * 2 + [10] * 6 + [1], dtype=np.float32)
 
-#: The largest size each observation entry can take, in layout order, from the arm's geometry and
-#: the joint speed cap (7 rad/s per hinge, 2 hinges per joint): segment centres 3.5 and 10 from the
-#: shoulder, the hand 13; turn rates 14 and 28 rad/s; centre speeds 14 * 3.5 and 14 * 7 + 28 * 3. The
-#: last entry, the goal speed, is bounded by the environment's `goal_speed`. 1 % on top leaves room
-#: for rounding (a unit quaternion's entry can come out as 1.0000001). For Gymnasium's spaces.
-OBSERVATION_BOUND = 1.01 * np.array([3.5] * 3 + [1] * 4 + [14] * 3 + [49] * 3 + [10] * 3 + [1] * 4 + [28] * 3
-                                    + [182] * 3 + [8, 8, 1] + [13] * 3 + [1], dtype=np.float32)
-
 #: Meaning of the four action entries of an arm, each in [-1, 1] and scaled by `MAX_TORQUE`: as in the
 #: original, torques about the world's horizontal axes on the two segments' bodies. The first two
 #: reach the shoulder's two axes, the last two the elbow's (see `ReacherEnv.torque_map`).
 ACTION_LAYOUT = ("upper segment, world x", "upper segment, world y", "forearm, world x", "forearm, world y")
 
-UPPER_LENGTH = 7.0  # shoulder to elbow; the capsule spans 6 of it (0.5 of joint gap at each end)
-FOREARM_LENGTH = 6.0  # elbow to the hand's centre
+# The arm as the original's colliders build it (ML-Agents 0.4.0, distances below the shoulder).
+UPPER_LENGTH = 7.0  # shoulder to elbow; the upper capsule spans 1 to 7 (centre 4)
+UPPER_CENTRE = 4.0
+FOREARM_LENGTH = 6.0  # elbow to the hand's centre; the forearm capsule spans 7 to 13 (centre 10)
+FOREARM_CENTRE = 3.0  # from the elbow
 SEGMENT_RADIUS = 0.5
 SEGMENT_MASS = 1.0
-HAND_RADIUS = 0.5
+HAND_RADIUS = 1.0  # the hand's sphere collider, radius 0.5 scaled by 2
+GOAL_RADIUS = 3.5  # hand and goal touch with centres closer than this: the hand's 1.0 + the goal's 2.5
+GOAL_SPEED = 1.0  # the largest goal speed, degrees per physics step
 GOAL_ORBIT_RADIUS = 8.0
 GOAL_HEIGHT = -1.0  # the goal circles 1 unit below the shoulder
 MAX_TORQUE = 150.0  # N*units per unit of action, as in the original
-MAX_JOINT_SPEED = 7.0  # rad/s, Unity's default cap on a body's angular velocity
+MAX_ANGULAR_SPEED = 7.0  # rad/s: Unity's default cap on each body's world angular speed
+ANGULAR_DRAG = 0.05  # Unity's angular drag: each physics step scales a body's angular velocity by 1 - 0.05 * dt
 PHYSICS_DT = 0.02  # seconds per physics step
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
 ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fewer than 128 joints
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
-# Each two-axis joint is two hinges joined by a light gimbal ring. The ring's inertia keeps the
-# gimbal-lock pose (segment along the first hinge axis) from spinning the segment about its own
-# axis at huge rates; it adds under 2 % to the inertia the arm's ordinary swings see.
-_RING_MASS = 0.05
-_RING_INERTIA = 1.0
+#: Version of the arm's dynamics. Checkpoints record it; one trained on another version is refused.
+DYNAMICS_VERSION = 1
+# Each two-axis joint is two hinges joined by a gimbal ring, which the original does not have: as
+# light as PyBullet's solver allows, so that it changes nothing measurable.
+_RING_MASS = 1e-3
+_RING_INERTIA = 1e-3
+
+
+def _capsule(radius: float, length: float) -> tuple[float, float, float]:
+    """Volume, and inertias about the centre (across, along the axis) at unit density, of a capsule
+    `length` long end to end: a cylinder and two half-spheres (whose centres of mass sit 3r/8 from
+    their flat faces, with 83/320 m r^2 about them across)."""
+    cylinder, half = math.pi * radius**2 * (length - 2 * radius), 2 / 3 * math.pi * radius**3
+    offset = (length - 2 * radius) / 2 + 3 * radius / 8
+    across = cylinder * (radius**2 / 4 + (length - 2 * radius) ** 2 / 12) + 2 * half * (83 / 320 * radius**2 + offset**2)
+    along = cylinder * radius**2 / 2 + 2 * half * 2 / 5 * radius**2
+    return cylinder + 2 * half, across, along
+
+
+def _segment_mass_properties(with_hand: bool) -> tuple[float, np.ndarray]:
+    """A segment's centre of mass (distance from its joint) and its inertia diagonal about it.
+
+    Unity gives a rigidbody the centre of mass and inertia of all its colliders at one uniform
+    density, scaled to the body's mass. The upper segment is one capsule (radius 0.5, 6 long);
+    the forearm is such a capsule from the elbow to the hand's centre plus the hand's sphere of
+    radius 1, which holds 48 % of the volume: its centre of mass sits 4.45 from the elbow, with
+    3.86 about it across the arm (23.7 about the elbow), against 3.0 and 2.75 for the capsule alone.
+    """
+    volume, across, along = _capsule(SEGMENT_RADIUS, 6.0)
+    centre = FOREARM_CENTRE if with_hand else UPPER_CENTRE
+    parts = [(volume, centre, across, along)]
+    if with_hand:
+        sphere = 4 / 3 * math.pi * HAND_RADIUS**3
+        parts.append((sphere, FOREARM_LENGTH, 2 / 5 * sphere * HAND_RADIUS**2, 2 / 5 * sphere * HAND_RADIUS**2))
+    total = sum(v for v, *_ in parts)
+    com = sum(v * at for v, at, *_ in parts) / total
+    across = sum(a + v * (at - com) ** 2 for v, at, a, _ in parts) / total  # parallel axes
+    along = sum(a for *_, a in parts) / total
+    return com, SEGMENT_MASS * np.array([across, across, along])
+
+
+UPPER_COM, UPPER_INERTIA = _segment_mass_properties(with_hand=False)  # 4.0, (2.75, 2.75, 0.12)
+FOREARM_COM, FOREARM_INERTIA = _segment_mass_properties(with_hand=True)  # 4.45, (3.86, 3.86, 0.26)
+
+#: The largest size each observation entry can take, in layout order, from the arm's geometry and
+#: the speed cap (7 rad/s for each segment): segment centres 4 and 10 from the shoulder, the hand
+#: 13; centres of mass moving at up to 7 * 4 and 7 * 7 + 7 * 4.45. The last entry, the goal speed,
+#: is bounded by the environment's `goal_speed`. 1 % on top leaves room for rounding (a unit
+#: quaternion's entry can come out as 1.0000001). For Gymnasium's spaces.
+OBSERVATION_BOUND = 1.01 * np.array(
+    [UPPER_CENTRE] * 3 + [1] * 4 + [MAX_ANGULAR_SPEED] * 3 + [MAX_ANGULAR_SPEED * UPPER_COM] * 3
+    + [UPPER_LENGTH + FOREARM_CENTRE] * 3 + [1] * 4 + [MAX_ANGULAR_SPEED] * 3
+    + [MAX_ANGULAR_SPEED * (UPPER_LENGTH + FOREARM_COM)] * 3
+    + [GOAL_ORBIT_RADIUS, GOAL_ORBIT_RADIUS, -GOAL_HEIGHT] + [UPPER_LENGTH + FOREARM_LENGTH] * 3 + [1],
+    dtype=np.float32)
+
+
+def _check_positive_int(value, name: str) -> int:
+    """`value` as an int if it is a positive whole number (not a bool); otherwise a ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _check_env_options(goal_radius: float, goal_speed: float, render_mode: str | None) -> None:
+    """The checks every Reacher constructor makes of the options it passes on to `ReacherEnv`."""
+    if not goal_radius > 0:
+        raise ValueError(f"goal_radius must be > 0, got {goal_radius!r}")
+    if not goal_speed >= 0:
+        raise ValueError(f"goal_speed must be >= 0 (degrees per physics step), got {goal_speed!r}")
+    if render_mode not in (None, "rgb_array", "human"):
+        raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
 
 
 class ReacherEnv:
     """Twenty (or `num_arms`) two-jointed arms that must keep their hands inside circling goals.
 
     Each arm hangs from a fixed shoulder: an upper segment and a forearm, capsules of radius 0.5
-    and mass 1, with a hand sphere at the forearm's tip, 13 units below the shoulder at rest.
-    Shoulder and elbow each turn about the two axes perpendicular to the hanging arm (no twist),
-    driven by torques `action * MAX_TORQUE`. A goal sphere circles each shoulder on a horizontal
-    circle of radius 8, 1 unit below it, at a speed drawn per arm at reset.
+    and mass 1, the forearm carrying the hand's sphere (radius 1) at its tip, 13 units below the
+    shoulder at rest. Shoulder and elbow each turn about the two axes perpendicular to the hanging
+    arm (no twist), driven by torques `action * MAX_TORQUE` about the world's x and y on each
+    segment. As in the original, each segment's world angular speed is capped at 7 rad/s and slowed
+    by an angular drag of 0.05, both after every physics step. A goal sphere circles each shoulder on
+    a horizontal circle of radius 8, 1 unit below it, at a speed drawn per arm at reset.
 
     Shapes (n = num_arms):
         reset()  -> obs (n, 33) float32, info dict
@@ -163,23 +231,14 @@ class ReacherEnv:
         num_arms: int = 20,
         *,
         seed: int | None = None,
-        goal_radius: float = 3.5,
-        goal_speed: float = 1.0,
+        goal_radius: float = GOAL_RADIUS,
+        goal_speed: float = GOAL_SPEED,
         render_mode: str | None = None,
         max_steps: int = MAX_STEPS,
     ) -> None:
-        if not isinstance(num_arms, (int, np.integer)) or num_arms < 1:
-            raise ValueError(f"num_arms must be a positive integer, got {num_arms!r}")
-        if not goal_radius > 0:
-            raise ValueError(f"goal_radius must be > 0, got {goal_radius!r}")
-        if not goal_speed >= 0:
-            raise ValueError(f"goal_speed must be >= 0 (degrees per physics step), got {goal_speed!r}")
-        if render_mode not in (None, "rgb_array", "human"):
-            raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
-        if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        self.max_steps = int(max_steps)  # 1000 in the original; shorter episodes are for quick tests
-        self.num_arms = int(num_arms)
+        self.num_arms = _check_positive_int(num_arms, "num_arms")
+        _check_env_options(goal_radius, goal_speed, render_mode)
+        self.max_steps = _check_positive_int(max_steps, "max_steps")  # 1000 in the original; fewer for quick tests
         self.goal_radius = float(goal_radius)
         self.goal_speed = float(goal_speed)
         self.render_mode = render_mode
@@ -187,12 +246,16 @@ class ReacherEnv:
         with _quiet_c_output():
             self._client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         self._build_scene()
+        self._q = self._qd = np.zeros((self.num_arms, 4))  # joint angles and speeds: the state
+        self._frames = _arm_frames(self._q)
+        self._in_goal = np.zeros(self.num_arms, dtype=bool)
         self._steps: int | None = None  # None until reset
 
     # -- building the scene --------------------------------------------------------------------
 
     def _build_scene(self) -> None:
-        """All arms as branches of one fixed multibody, so each state read is one PyBullet call."""
+        """The arms as branches of fixed multibodies, up to ARMS_PER_BODY a body, so that the
+        torques and each state read are one PyBullet call per body (one for the task's 20 arms)."""
         c = self._client
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(PHYSICS_DT, physicsClientId=c)
@@ -200,66 +263,58 @@ class ReacherEnv:
         cols = math.ceil(math.sqrt(n))
         grid = np.array([(i % cols, i // cols) for i in range(n)], dtype=np.float64) * ARM_SPACING
         self._shoulders = np.column_stack([grid, np.zeros(n)])  # (n, 3) world positions
-
-        def capsule(centre_z: float) -> tuple[int, int]:
-            height = 6.0 - 2 * SEGMENT_RADIUS
-            col = pb.createCollisionShape(pb.GEOM_CAPSULE, radius=SEGMENT_RADIUS, height=height,
-                                          collisionFramePosition=[0, 0, centre_z], physicsClientId=c)
-            vis = pb.createVisualShape(pb.GEOM_CAPSULE, radius=SEGMENT_RADIUS, length=height,
-                                       visualFramePosition=[0, 0, centre_z],
-                                       rgbaColor=[0.85, 0.85, 0.9, 1], physicsClientId=c)
-            return col, vis
-
-        upper_col, upper_vis = capsule(-UPPER_LENGTH / 2)
-        fore_col, _ = capsule(-FOREARM_LENGTH / 2)
-        fore_vis = pb.createVisualShapeArray(
-            shapeTypes=[pb.GEOM_CAPSULE, pb.GEOM_SPHERE], radii=[SEGMENT_RADIUS, HAND_RADIUS + 0.15],
-            lengths=[6.0 - 2 * SEGMENT_RADIUS, 0],
-            visualFramePositions=[[0, 0, -FOREARM_LENGTH / 2], [0, 0, -FOREARM_LENGTH]],
-            rgbaColors=[[0.85, 0.85, 0.9, 1], [0.2, 0.3, 0.9, 1]], physicsClientId=c)
-        ring_vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=0.6, rgbaColor=[0.3, 0.3, 0.3, 1],
-                                        physicsClientId=c)
-        # One multibody per group of up to ARMS_PER_BODY arms: PyBullet's joint-array calls take
-        # fewer than 128 joints. The 20 arms of the task are one body, so each state read is one call.
         groups = [range(start, min(n, start + ARMS_PER_BODY)) for start in range(0, n, ARMS_PER_BODY)]
-        self._bodies = [self._build_arms(arms, upper_col, upper_vis, fore_col, fore_vis, ring_vis) for arms in groups]
+        self._bodies = [self._build_arms(arms) for arms in groups]
         self._joints = [list(range(4 * len(arms))) for arms in groups]  # per body
-        self._segment_links = [joints[1::4] + joints[3::4] for joints in self._joints]  # its uppers, its forearms
-        self._forearm_links = [joints[3::4] for joints in self._joints]
         self._arm_slices = [slice(arms.start, arms.stop) for arms in groups]  # each body's rows of an (n, ...) array
         self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
 
-    def _build_arms(self, arms: range, upper_col: int, upper_vis: int, fore_col: int, fore_vis: int,
-                    ring_vis: int) -> int:
-        """One fixed multibody holding `arms` as branches, torque-driven; returns its id."""
+    def _build_arms(self, arms: range) -> int:
+        """One fixed multibody holding `arms` as branches, torque-driven; returns its id.
+
+        Each arm is four links: a ring and the upper segment (the shoulder's hinges about x, then
+        the turned y), a ring and the forearm (the elbow's). Every link frame starts turned 180
+        degrees about x, as the original's capsules are, so a hanging segment reads the quaternion
+        (1, 0, 0, 0); its +z runs down the segment. The second hinge turns about the frame's -y,
+        which is the world's +y at rest. No collision shapes (nothing ever touches): the masses and
+        inertias are the original's, set explicitly.
+        """
         c = self._client
-        links: dict[str, list] = {k: [] for k in ("mass", "col", "vis", "pos", "inertial", "parent", "axis")}
+        colour = [0.9, 0.55, 0.15, 1]  # segments orange, the hand blue
+        upper_vis = pb.createVisualShape(pb.GEOM_CAPSULE, radius=SEGMENT_RADIUS, length=6.0 - 2 * SEGMENT_RADIUS,
+                                         visualFramePosition=[0, 0, UPPER_CENTRE], rgbaColor=colour,
+                                         physicsClientId=c)
+        fore_vis = pb.createVisualShapeArray(
+            shapeTypes=[pb.GEOM_CAPSULE, pb.GEOM_SPHERE], radii=[SEGMENT_RADIUS, HAND_RADIUS],
+            lengths=[6.0 - 2 * SEGMENT_RADIUS, 0], visualFramePositions=[[0, 0, FOREARM_CENTRE], [0, 0, FOREARM_LENGTH]],
+            rgbaColors=[colour, [0.15, 0.35, 0.95, 1]], physicsClientId=c)
+        turned, x_axis, y_down = [1, 0, 0, 0], [1, 0, 0], [0, -1, 0]
+        links: dict[str, list] = {k: [] for k in ("mass", "vis", "pos", "orn", "com", "parent", "axis", "inertia")}
         for i, arm in enumerate(arms):
             first = 4 * i  # link indices of this arm: ring, upper, ring, forearm
-            for mass, col, vis, pos, inertial, parent, axis in (
-                (_RING_MASS, -1, ring_vis, self._shoulders[arm], 0.0, 0, [1, 0, 0]),
-                (SEGMENT_MASS, upper_col, upper_vis, [0, 0, 0], -UPPER_LENGTH / 2, first + 1, [0, 1, 0]),
-                (_RING_MASS, -1, ring_vis, [0, 0, -UPPER_LENGTH], 0.0, first + 2, [1, 0, 0]),
-                (SEGMENT_MASS, fore_col, fore_vis, [0, 0, 0], -FOREARM_LENGTH / 2, first + 3, [0, 1, 0]),
+            for row in (
+                (_RING_MASS, -1, self._shoulders[arm], turned, 0.0, 0, x_axis, _RING_INERTIA),
+                (SEGMENT_MASS, upper_vis, [0, 0, 0], [0, 0, 0, 1], UPPER_COM, first + 1, y_down, UPPER_INERTIA),
+                (_RING_MASS, -1, [0, 0, UPPER_LENGTH], [0, 0, 0, 1], 0.0, first + 2, x_axis, _RING_INERTIA),
+                (SEGMENT_MASS, fore_vis, [0, 0, 0], [0, 0, 0, 1], FOREARM_COM, first + 3, y_down, FOREARM_INERTIA),
             ):
-                for key, value in zip(links, (mass, col, vis, list(pos), [0, 0, inertial], parent, axis)):
+                for key, value in zip(links, row):
                     links[key].append(value)
         count = 4 * len(arms)
         body = pb.createMultiBody(
             baseMass=0, basePosition=[0, 0, 0],
-            linkMasses=links["mass"], linkCollisionShapeIndices=links["col"],
-            linkVisualShapeIndices=links["vis"], linkPositions=links["pos"],
-            linkOrientations=[[0, 0, 0, 1]] * count, linkInertialFramePositions=links["inertial"],
+            linkMasses=links["mass"], linkCollisionShapeIndices=[-1] * count,
+            linkVisualShapeIndices=links["vis"], linkPositions=[list(p) for p in links["pos"]],
+            linkOrientations=links["orn"], linkInertialFramePositions=[[0, 0, z] for z in links["com"]],
             linkInertialFrameOrientations=[[0, 0, 0, 1]] * count, linkParentIndices=links["parent"],
             linkJointTypes=[pb.JOINT_REVOLUTE] * count, linkJointAxis=links["axis"], physicsClientId=c)
         joints = list(range(count))
-        # Arms never touch each other and nothing else is in the scene: no collision detection.
-        for link in [-1, *joints]:
-            pb.setCollisionFilterGroupMask(body, link, 0, 0, physicsClientId=c)
-            pb.changeDynamics(body, link, linearDamping=0.0, angularDamping=0.05,
-                              maxJointVelocity=MAX_JOINT_SPEED, physicsClientId=c)
-        for ring in joints[0::2]:
-            pb.changeDynamics(body, ring, localInertiaDiagonal=[_RING_INERTIA] * 3, physicsClientId=c)
+        for link, inertia in zip(joints, links["inertia"]):
+            pb.changeDynamics(body, link, localInertiaDiagonal=np.broadcast_to(inertia, 3).tolist(),
+                              physicsClientId=c)
+        # PyBullet's own drag on a multibody is quadratic in the speed; the original's is linear, so
+        # it is switched off here and applied as a torque on each body (`_joint_torques`).
+        pb.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
         # Joints come with a velocity motor that would brake them; switch it off for torque control.
         pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * count, physicsClientId=c)
         return body
@@ -276,10 +331,10 @@ class ReacherEnv:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         n = self.num_arms
-        for body, joints in zip(self._bodies, self._joints):
-            zeros = [[0.0]] * len(joints)
-            pb.resetJointStatesMultiDof(body, joints, zeros, zeros, physicsClientId=self._client)
-        start = self._rng.uniform(0.0, 360.0, n)  # degrees
+        self._q, self._qd = np.zeros((n, 4)), np.zeros((n, 4))
+        self._frames = _arm_frames(self._q)
+        self._write_joint_states()
+        start = self._rng.integers(0, 360, n).astype(np.float64)  # whole degrees, as Random.Range(0, 360)
         self._goal_rate = self._rng.uniform(-self.goal_speed, self.goal_speed, n)  # degrees per physics step
         # The goals' whole paths, relative to the shoulders, one row per physics step of the episode.
         ticks = np.arange(self.max_steps * PHYSICS_STEPS_PER_STEP + 1)[:, None]
@@ -288,8 +343,7 @@ class ReacherEnv:
                                     np.full_like(angle, GOAL_HEIGHT)], axis=-1)  # (4001, n, 3)
         self._physics_steps = 0
         self._steps = 0
-        self._segments_now = segments = self._read_segments()
-        return self._observe(segments, self._hand_from_forearm(segments[n:])), {}
+        return self._observe(), {}
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Apply `actions` (num_arms, 4) for 4 physics steps; return obs, reward, terminated, truncated, info."""
@@ -298,31 +352,32 @@ class ReacherEnv:
             raise RuntimeError("call reset() before step()")
         if self._steps >= self.max_steps:
             raise RuntimeError(f"the episode ended after {self.max_steps} steps: call reset() to start another")
-        actions = np.clip(self._check_actions(actions), -1.0, 1.0)
-        torques = MAX_TORQUE * np.einsum("nij,nj->ni", self.torque_map(), actions)
-        per_body = [(body, joints, torques[arms].ravel().tolist()) for body, joints, arms in
-                    zip(self._bodies, self._joints, self._arm_slices)]
-        c, substeps = self._client, PHYSICS_STEPS_PER_STEP
+        actions = MAX_TORQUE * np.clip(self._check_actions(actions), -1.0, 1.0)
+        substeps = PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
         for k in range(substeps):
-            # PyBullet clears motor torques after every physics step: apply them each time.
-            for body, joints, forces in per_body:
-                pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=forces, physicsClientId=c)
-            pb.stepSimulation(physicsClientId=c)
-            if k < substeps - 1:  # the last physics step's hand comes with the full state read below
-                hands[k] = self._hand_positions()
+            # The original pushes each body about the world's axes on every physics step, so the
+            # map to joint torques follows the pose; PyBullet clears torques after each step.
+            self._write_torques(_joint_torques(self._frames, self._qd, actions))
+            pb.stepSimulation(physicsClientId=self._client)
+            self._read_joint_states()
+            self._frames = _arm_frames(self._q)
+            capped = _capped(self._q, self._qd, self._frames)
+            if capped is not None:
+                self._qd = capped
+                self._write_joint_states()
+            hands[k] = _hand_positions(self._frames)
         self._physics_steps += substeps
         self._steps += 1
-        self._segments_now = segments = self._read_segments()
-        hands[-1] = self._hand_from_forearm(segments[self.num_arms:])
         goals = self._goal_path[self._physics_steps - substeps + 1:self._physics_steps + 1]
         distance = np.linalg.norm(hands - goals, axis=2)  # (substeps, num_arms)
         reward = REWARD_PER_PHYSICS_STEP * (distance < self.goal_radius).sum(axis=0)
+        self._in_goal = distance[-1] < self.goal_radius
         if self.render_mode == "human":
             self._place_goals()
         terminated = np.zeros(self.num_arms, dtype=bool)  # reaching is never over early
         truncated = np.full(self.num_arms, self._steps >= self.max_steps)
-        return self._observe(segments, hands[-1]), reward, terminated, truncated, {"goal_distance": distance[-1]}
+        return self._observe(), reward, terminated, truncated, {"goal_distance": distance[-1]}
 
     def torque_map(self) -> np.ndarray:
         """(num_arms, 4, 4) matrices B with joint torques = MAX_TORQUE * B @ action, for the current pose.
@@ -330,20 +385,11 @@ class ReacherEnv:
         As in the original, an action is two torques about the world's horizontal axes x and y:
         actions 0-1 on the upper segment's body, 2-3 on the forearm's. A torque on a body reaches a
         joint as its component along that joint's axis (and the forearm's reaches the shoulder as
-        well, as an outside push on the whole arm would). The joint axes are x (fixed), the upper
-        segment's y (shoulder); the upper segment's x and the forearm's y (elbow). The map is taken
-        at the start of a step and held for its 4 physics steps, like the action.
+        well, as an outside push on the whole arm would). The map follows the pose physics step
+        by physics step, as the original's pushes about fixed world axes do.
         """
-        n = self.num_arms
-        upper, forearm = self._segments_now[:n, 3:7], self._segments_now[n:, 3:7]
-        shoulder_2, elbow_1, elbow_2 = _rotated_axis(upper, 1), _rotated_axis(upper, 0), _rotated_axis(forearm, 1)
-        B = np.zeros((n, 4, 4))
-        B[:, 0, 0] = B[:, 0, 2] = 1.0  # shoulder axis 1 is world x: both bodies' x torques reach it
-        B[:, 1, 0] = B[:, 1, 2] = shoulder_2[:, 0]
-        B[:, 1, 1] = B[:, 1, 3] = shoulder_2[:, 1]
-        B[:, 2, 2:] = elbow_1[:, :2]  # the elbow feels the forearm's torque only
-        B[:, 3, 2:] = elbow_2[:, :2]
-        return B
+        self._check_open()
+        return _torque_map(self._q)
 
     def _check_actions(self, actions) -> np.ndarray:
         expected = (self.num_arms, self.action_size)
@@ -361,52 +407,50 @@ class ReacherEnv:
         if self._client is None:
             raise RuntimeError("this ReacherEnv is closed")
 
-    # -- reading the state ---------------------------------------------------------------------
+    # -- talking to PyBullet: one call per body for each ----------------------------------------
 
-    def _hand_positions(self) -> np.ndarray:
-        """Hand centres relative to the shoulders, (num_arms, 3), from a read of the forearms alone."""
-        per_body = [pb.getLinkStates(body, links, computeForwardKinematics=1, physicsClientId=self._client)
-                    for body, links in zip(self._bodies, self._forearm_links)]
-        return self._hand_from_forearm(np.array([s[0] + s[4] for states in per_body for s in states]))
+    def _write_torques(self, torques: np.ndarray) -> None:
+        for body, joints, arms in zip(self._bodies, self._joints, self._arm_slices):
+            pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=torques[arms].ravel().tolist(),
+                                         physicsClientId=self._client)
 
-    def _hand_from_forearm(self, forearm: np.ndarray) -> np.ndarray:
-        """The hand lies as far beyond the forearm's centre (columns 0-2) as the elbow (columns
-        -3:) lies before it."""
-        return 2 * forearm[:, 0:3] - forearm[:, -3:] - self._shoulders
+    def _read_joint_states(self) -> None:
+        states = [s for body, joints in zip(self._bodies, self._joints)
+                  for s in pb.getJointStates(body, joints, physicsClientId=self._client)]
+        self._q = np.array([s[0] for s in states]).reshape(self.num_arms, 4)
+        self._qd = np.array([s[1] for s in states]).reshape(self.num_arms, 4)
 
-    def _read_segments(self) -> np.ndarray:
-        """World state of every segment, (2 * num_arms, 16): uppers, then forearms; per row the
-        centre, quaternion x y z w, angular velocity, velocity, and joint-side end."""
-        # Without computeForwardKinematics PyBullet returns the poses of one physics step ago.
-        per_body = [pb.getLinkStates(body, links, computeLinkVelocity=1, computeForwardKinematics=1,
-                                     physicsClientId=self._client)
-                    for body, links in zip(self._bodies, self._segment_links)]
-        if len(per_body) > 1:  # each body lists its uppers, then its forearms: put all uppers first
-            per_body = [[s for states in per_body for s in states[:len(states) // 2]]
-                        + [s for states in per_body for s in states[len(states) // 2:]]]
-        return np.array([s[0] + s[1] + s[7] + s[6] + s[4] for s in per_body[0]])
+    def _write_joint_states(self) -> None:
+        for body, joints, arms in zip(self._bodies, self._joints, self._arm_slices):
+            pb.resetJointStatesMultiDof(body, joints, self._q[arms].reshape(-1, 1).tolist(),
+                                        self._qd[arms].reshape(-1, 1).tolist(), physicsClientId=self._client)
 
-    def _observe(self, segments: np.ndarray, hand: np.ndarray) -> np.ndarray:
+    def _observe(self) -> np.ndarray:
         """The (num_arms, 33) float32 observation, laid out as OBSERVATION_LAYOUT says."""
-        n = self.num_arms
-        obs = np.empty((n, self.observation_size), dtype=np.float32)
-        obs[:, 0:13] = segments[:n, :13]
-        obs[:, 13:26] = segments[n:, :13]
-        obs[:, 0:3] -= self._shoulders
-        obs[:, 13:16] -= self._shoulders
-        obs[:, 26:29] = self._goal_path[self._physics_steps]
-        obs[:, 29:32] = hand
-        obs[:, 32] = self._goal_rate
+        L = OBSERVATION_LAYOUT
+        obs = np.empty((self.num_arms, self.observation_size), dtype=np.float32)
+        for segment, fields in zip(("upper", "forearm"), _segment_states(self._q, self._qd, self._frames)):
+            for name, value in zip(SEGMENT_FIELDS, fields):
+                obs[:, L[f"{segment}_{name}"]] = value
+        obs[:, L["goal_position"]] = self._goal_path[self._physics_steps]
+        obs[:, L["hand_position"]] = _hand_positions(self._frames)
+        obs[:, L["goal_speed"]] = self._goal_rate[:, None]
         return obs
 
     def joint_states(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint angles (rad) and speeds (rad/s), each (num_arms, 4) in action order: the arms' model."""
         self._check_open()
-        states = [state for body, joints in zip(self._bodies, self._joints)
-                  for state in pb.getJointStates(body, joints, physicsClientId=self._client)]
-        q = np.array([s[0] for s in states]).reshape(self.num_arms, 4)
-        qd = np.array([s[1] for s in states]).reshape(self.num_arms, 4)
-        return q, qd
+        return self._q.copy(), self._qd.copy()
+
+    def segment_dynamics(self) -> dict[str, dict[str, object]]:
+        """Mass, centre of mass (distance from the segment's joint) and inertia diagonal about it
+        (across, across, along) of the first arm's upper segment and forearm, as PyBullet holds them."""
+        self._check_open()
+        out = {}
+        for name, link in (("upper", 1), ("forearm", 3)):
+            mass, _, inertia, com, *_ = pb.getDynamicsInfo(self._bodies[0], link, physicsClientId=self._client)
+            out[name] = {"mass": mass, "centre_of_mass": com[2], "inertia": tuple(inertia)}
+        return out
 
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Joint torques (num_arms, 4) that give accelerations `qdd` at angles `q` and speeds `qd`."""
@@ -420,7 +464,11 @@ class ReacherEnv:
     # -- pictures and lifetime -----------------------------------------------------------------
 
     def render(self, width: int = 640, height: int = 480) -> np.ndarray:
-        """An RGB image (height, width, 3) uint8 of the arms and goals, from PyBullet's software renderer."""
+        """An RGB image (height, width, 3) uint8 of the arms and goals, from PyBullet's software renderer.
+
+        Segments are orange, hands blue; a goal is red while its hand is outside it and turns green
+        while the hand is in it, as the original's goals did.
+        """
         self._check_open()
         c = self._client
         self._place_goals()
@@ -436,25 +484,34 @@ class ReacherEnv:
         return np.reshape(np.asarray(rgba, dtype=np.uint8), (height, width, 4))[:, :, :3].copy()
 
     def _place_goals(self) -> None:
-        """Move the goal spheres (visual only, made on first use) to where the goals are now."""
+        """Move the goal spheres to where the goals are now, coloured by whether the hand is in them."""
         c = self._client
         if not self._goal_bodies:
-            goal_vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=self.goal_radius - HAND_RADIUS,
-                                            rgbaColor=[0.1, 0.8, 0.2, 0.6], physicsClientId=c)
-            self._goal_bodies = [pb.createMultiBody(baseMass=0, baseVisualShapeIndex=goal_vis,
-                                                    basePosition=shoulder.tolist(), physicsClientId=c)
-                                 for shoulder in self._shoulders]
-            # a floor under the hanging hands, so the picture has depth
-            low, high = self._shoulders.min(axis=0), self._shoulders.max(axis=0)
-            half = (high - low) / 2 + ARM_SPACING / 2
-            floor = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[half[0], half[1], 0.1],
-                                         rgbaColor=[0.75, 0.72, 0.68, 1], physicsClientId=c)
-            pb.createMultiBody(baseMass=0, baseVisualShapeIndex=floor, physicsClientId=c,
-                               basePosition=[*((low + high) / 2)[:2], -UPPER_LENGTH - FOREARM_LENGTH - 3])
-        if self._steps is not None:
-            goals = self._shoulders + self._goal_path[self._physics_steps]
-            for body, goal in zip(self._goal_bodies, goals):
-                pb.resetBasePositionAndOrientation(body, goal.tolist(), [0, 0, 0, 1], physicsClientId=c)
+            self._build_picture_scene()
+        if self._steps is None:
+            return
+        goals = self._shoulders + self._goal_path[self._physics_steps]
+        in_goal = self._in_goal if self._steps else np.zeros(self.num_arms, dtype=bool)
+        for body, goal, inside in zip(self._goal_bodies, goals, in_goal):
+            pb.resetBasePositionAndOrientation(body, goal.tolist(), [0, 0, 0, 1], physicsClientId=c)
+            pb.changeVisualShape(body, -1, rgbaColor=[0.1, 0.85, 0.2, 0.7] if inside else [0.9, 0.15, 0.1, 0.5],
+                                 physicsClientId=c)
+
+    def _build_picture_scene(self) -> None:
+        """Goal spheres (visual only) and a floor under the hanging hands, made for the first picture
+        only: in the physics scene they would slow every step."""
+        c = self._client
+        goal_vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=self.goal_radius - HAND_RADIUS,
+                                        rgbaColor=[0.9, 0.15, 0.1, 0.5], physicsClientId=c)
+        self._goal_bodies = [pb.createMultiBody(baseMass=0, baseVisualShapeIndex=goal_vis,
+                                                basePosition=shoulder.tolist(), physicsClientId=c)
+                             for shoulder in self._shoulders]
+        low, high = self._shoulders.min(axis=0), self._shoulders.max(axis=0)
+        half = (high - low) / 2 + ARM_SPACING / 2
+        floor = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[half[0], half[1], 0.1],
+                                     rgbaColor=[0.93, 0.93, 0.9, 1], physicsClientId=c)
+        pb.createMultiBody(baseMass=0, baseVisualShapeIndex=floor, physicsClientId=c,
+                           basePosition=[*((low + high) / 2)[:2], -UPPER_LENGTH - FOREARM_LENGTH - 3])
 
     def close(self) -> None:
         """Disconnect from PyBullet. Closing twice is harmless."""
@@ -473,13 +530,126 @@ class ReacherEnv:
             pb.disconnect(physicsClientId=self._client)
 
 
+# -- the arm's kinematics, all arms at once ------------------------------------------------------
+#
+# Joint angles q (n, 4) in action order: the shoulder's hinges about the world's x and then the
+# turned y, the elbow's about the upper segment's x and then the turned y. A segment's hinge frame
+# K (Rx(q0) Ry(q1) for the upper segment, K_upper Rx(q2) Ry(q3) for the forearm) hangs along its
+# -z; the body the original reports is K turned 180 degrees about x. Vectors are (3, n) arrays.
 
-def _rotated_axis(quaternion: np.ndarray, axis: int) -> np.ndarray:
-    """Column `axis` (0: x, 1: y) of the rotation matrices of quaternions (n, 4) in x y z w order."""
-    x, y, z, w = quaternion.T
-    if axis == 0:
-        return np.column_stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
-    return np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])
+class _ArmFrames(NamedTuple):
+    """World directions, each (3, n), that the physics step needs: the joints' four axes, and the
+    two segments' long axes (pointing up the segment, from the hand towards the shoulder)."""
+    axes: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    upper_z: np.ndarray
+    forearm_z: np.ndarray
+
+
+def _arm_frames(q: np.ndarray) -> _ArmFrames:
+    c0, c1, c2, c3 = np.cos(q).T
+    s0, s1, s2, s3 = np.sin(q).T
+    x = np.array([c1, s0 * s1, -c0 * s1])  # the upper segment's hinge frame: the elbow's first axis
+    y = np.array([np.zeros_like(c0), c0, s0])  # the shoulder's second axis, Rx(q0) y
+    z = np.array([s1, -s0 * c1, c0 * c1])
+    world_x = np.zeros_like(x)
+    world_x[0] = 1.0
+    return _ArmFrames((world_x, y, x, c2 * y + s2 * z), z, s3 * x - s2 * c3 * y + c2 * c3 * z)
+
+
+def _hand_positions(frames: _ArmFrames) -> np.ndarray:
+    """Hand centres (n, 3) relative to the shoulders."""
+    return -(UPPER_LENGTH * frames.upper_z + FOREARM_LENGTH * frames.forearm_z).T
+
+
+def _spins(frames: _ArmFrames, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World angular velocities (3, n) of the upper segment and the forearm."""
+    a0, a1, a2, a3 = frames.axes
+    upper = qd[:, 0] * a0 + qd[:, 1] * a1
+    return upper, upper + qd[:, 2] * a2 + qd[:, 3] * a3
+
+
+def _joint_torques(frames: _ArmFrames, qd: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Joint torques (n, 4) for world torques `actions` (n, 4: x and y on the upper segment, then on
+    the forearm), plus the original's angular drag on each body.
+
+    A torque on a body reaches a joint as its component along that joint's axis: the shoulder feels
+    both bodies', the elbow the forearm's alone. Unity's angular drag scales each body's angular
+    velocity by 1 - 0.05 dt per physics step, after which the joint solver carries the bodies on
+    together; to first order in dt that is the torque -0.05 I w on each body, applied here.
+    """
+    a0, a1, a2, a3 = frames.axes
+    upper, forearm = np.zeros((3, len(qd))), np.zeros((3, len(qd)))
+    upper[:2], forearm[:2] = actions[:, :2].T, actions[:, 2:].T
+    for torque, spin, z, inertia in zip((upper, forearm), _spins(frames, qd), (frames.upper_z, frames.forearm_z),
+                                        (UPPER_INERTIA, FOREARM_INERTIA)):
+        torque -= ANGULAR_DRAG * (inertia[0] * spin + (inertia[2] - inertia[0]) * (z * spin).sum(axis=0) * z)
+    both = upper + forearm
+    return np.column_stack([(a0 * both).sum(axis=0), (a1 * both).sum(axis=0),
+                            (a2 * forearm).sum(axis=0), (a3 * forearm).sum(axis=0)])
+
+
+def _torque_map(q: np.ndarray) -> np.ndarray:
+    """(n, 4, 4) matrices B with joint torques = B @ world torques, at angles q (`_joint_torques` without drag)."""
+    frames, still = _arm_frames(q), np.zeros_like(q)
+    return np.stack([_joint_torques(frames, still, np.eye(4)[[i] * len(q)]) for i in range(4)], axis=-1)
+
+
+def _capped(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> np.ndarray | None:
+    """Joint speeds (n, 4) with each segment's world angular speed capped at 7 rad/s, or None if
+    no segment is over the cap.
+
+    Unity (PhysX) shortens each body's angular velocity to 7 rad/s after the physics step. Here
+    the joints hold the state: the shoulder's speeds follow the upper segment's exactly; the
+    elbow's are the forearm's new turn relative to the upper segment, projected onto the elbow's
+    two axes (the part they cannot hold is the locked twist), and shortened further in the rare
+    case that the projection leaves the forearm above the cap.
+    """
+    cap2 = MAX_ANGULAR_SPEED**2
+    upper, forearm = _spins(frames, qd)
+    speed2 = (upper * upper).sum(axis=0), (forearm * forearm).sum(axis=0)
+    if speed2[0].max() <= cap2 and speed2[1].max() <= cap2:
+        return None
+    k_upper, k_forearm = (np.minimum(1.0, MAX_ANGULAR_SPEED / np.sqrt(np.maximum(s, 1e-24))) for s in speed2)
+    upper = upper * k_upper
+    _, _, elbow_1, elbow_2 = frames.axes
+    turn = forearm * k_forearm - upper
+    elbow = np.array([(elbow_1 * turn).sum(axis=0), (elbow_2 * turn).sum(axis=0)])
+    turn = elbow[0] * elbow_1 + elbow[1] * elbow_2
+    # |upper + t turn| = cap where t = 1 is too fast; |upper| <= cap, so such a t in (0, 1) exists
+    over = upper + turn
+    over = (over * over).sum(axis=0) > cap2
+    if over.any():
+        a, b, rest = (turn * turn).sum(axis=0), 2 * (upper * turn).sum(axis=0), (upper * upper).sum(axis=0) - cap2
+        t = (-b + np.sqrt(np.maximum(b * b - 4 * a * rest, 0.0))) / np.maximum(2 * a, 1e-24)
+        elbow = elbow * np.where(over, np.clip(t, 0.0, 1.0), 1.0)
+    return np.column_stack([qd[:, :2] * k_upper[:, None], elbow.T])
+
+
+def _quaternion_of_hinges(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Quaternions (n, 4), x y z w, of Rx(a) Ry(b)."""
+    sa, ca, sb, cb = np.sin(a / 2), np.cos(a / 2), np.sin(b / 2), np.cos(b / 2)
+    return np.stack([sa * cb, ca * sb, sa * sb, ca * cb], axis=-1)
+
+
+def _quaternion_product(p: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """p r for quaternions (n, 4), x y z w: the rotation r, then p."""
+    pv, pw, rv, rw = p[:, :3], p[:, 3:], r[:, :3], r[:, 3:]
+    return np.column_stack([pw * rv + rw * pv + np.cross(pv, rv), pw * rw - (pv * rv).sum(axis=1, keepdims=True)])
+
+
+def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> tuple[tuple, tuple]:
+    """(position, quaternion, angular velocity, velocity) of the upper segment and of the forearm,
+    in the observation's meaning (SEGMENT_FIELDS), each (n, 3) or (n, 4), positions relative to
+    the shoulder, velocities of the centres of mass."""
+    spin_upper, spin_forearm = _spins(frames, qd)
+    elbow = -UPPER_LENGTH * frames.upper_z
+    turn_upper = _quaternion_of_hinges(q[:, 0] + np.pi, -q[:, 1])  # K Rx(pi) = Rx(q0 + pi) Ry(-q1)
+    turn_forearm = _quaternion_product(turn_upper, _quaternion_of_hinges(q[:, 2], -q[:, 3]))
+    upper = ((-UPPER_CENTRE * frames.upper_z).T, turn_upper, spin_upper.T,
+             np.cross(spin_upper, -UPPER_COM * frames.upper_z, axis=0).T)
+    forearm = ((elbow - FOREARM_CENTRE * frames.forearm_z).T, turn_forearm, spin_forearm.T,
+               (np.cross(spin_upper, elbow, axis=0) + np.cross(spin_forearm, -FOREARM_COM * frames.forearm_z, axis=0)).T)
+    return upper, forearm
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
@@ -552,7 +722,7 @@ def arm_inverse_kinematics(target: np.ndarray, reference: np.ndarray | None = No
     return q[best, np.arange(len(target))]
 
 
-def scripted_policy(env: ReacherEnv, stiffness: float = 40.0) -> Callable[[np.ndarray], np.ndarray]:
+def scripted_policy(env: ReacherEnv, stiffness: float = 10.0) -> Callable[[np.ndarray], np.ndarray]:
     """A hand-written controller for `env`: inverse kinematics, then computed-torque PD control.
 
     It reads the goal from the observation and the joints from the env's model, finds the joint
@@ -1398,6 +1568,7 @@ class DDPGAgent:
         """Networks, optimisers (unless `optimizers=False`), noise and counters: all but the replay buffer."""
         state = {
             "format": self._FORMAT,
+            "dynamics": DYNAMICS_VERSION,
             "sizes": [self.obs_size, self.action_size, self.num_arms],
             "config": dataclasses.asdict(self.config),
             "actor_local": self.actor_local.state_dict(), "actor_target": self.actor_target.state_dict(),
@@ -1416,6 +1587,10 @@ class DDPGAgent:
     def load_state_dict(self, state: dict) -> None:
         if not isinstance(state, dict) or state.get("format") != self._FORMAT:
             raise ValueError("not a reacher_lib DDPGAgent checkpoint")
+        if state.get("dynamics", 0) != DYNAMICS_VERSION:
+            raise ValueError(f"the checkpoint was trained on the Reacher's dynamics version {state.get('dynamics', 0)};"
+                             f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm): retrain"
+                             " it with `python reacher_lib.py train`")
         sizes = [self.obs_size, self.action_size, self.num_arms]
         if list(state["sizes"]) != sizes:
             raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
@@ -2010,8 +2185,8 @@ class ReacherVectorEnv(gymnasium.vector.VectorEnv):
     metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"],
                 "render_fps": 12.5}
 
-    def __init__(self, num_envs: int = 20, *, render_mode: str | None = None, goal_radius: float = 3.5,
-                 goal_speed: float = 1.0, max_steps: int = MAX_STEPS) -> None:
+    def __init__(self, num_envs: int = 20, *, render_mode: str | None = None, goal_radius: float = GOAL_RADIUS,
+                 goal_speed: float = GOAL_SPEED, max_steps: int = MAX_STEPS) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self._env = ReacherEnv(num_envs, goal_radius=goal_radius, goal_speed=goal_speed,
@@ -2051,16 +2226,16 @@ class ReacherVectorEnv(gymnasium.vector.VectorEnv):
 
 
 class ReacherArmEnv(gymnasium.Env):
-    """One arm of the Reacher as a `gymnasium.Env`: `gymnasium.make("reacher_lib/Reacher-v0")`.
+    """One arm of the Reacher as a `gymnasium.Env`: `gymnasium.make("reacher_lib/Reacher-v1")`.
 
     observation (33,) float32, action (4,) in [-1, 1], reward 0 to 0.04 per step, truncated after
     `max_steps` (1000) steps, never terminated. For many arms at once use `ReacherVectorEnv` or
-    `gymnasium.make_vec("reacher_lib/Reacher-v0", num_envs=20, vectorization_mode="vector_entry_point")`.
+    `gymnasium.make_vec("reacher_lib/Reacher-v1", num_envs=20, vectorization_mode="vector_entry_point")`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 12.5}
 
-    def __init__(self, render_mode: str | None = None, *, goal_radius: float = 3.5, goal_speed: float = 1.0,
+    def __init__(self, render_mode: str | None = None, *, goal_radius: float = GOAL_RADIUS, goal_speed: float = GOAL_SPEED,
                  max_steps: int = MAX_STEPS) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
@@ -2097,7 +2272,7 @@ def _observation_space(goal_speed: float) -> gymnasium.spaces.Box:
     return gymnasium.spaces.Box(-bound, bound, dtype=np.float32)
 
 
-GYMNASIUM_ID = "reacher_lib/Reacher-v0"
+GYMNASIUM_ID = "reacher_lib/Reacher-v1"  # v0 had the earlier arm (DYNAMICS_VERSION 0)
 if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's reload) registers once
     gymnasium.register(GYMNASIUM_ID, entry_point="reacher_lib:ReacherArmEnv",
                        vector_entry_point="reacher_lib:ReacherVectorEnv")

@@ -52,10 +52,12 @@ def test_observation_layout_covers_33_floats_in_order():
 def test_reset_hangs_every_arm_straight_down_at_rest(env):
     obs, _ = env.reset(seed=2)
     L = rl.OBSERVATION_LAYOUT
-    np.testing.assert_allclose(obs[:, L["upper_position"]], [[0, 0, -3.5]] * 20, atol=1e-5)
+    # as in the original: capsule centres 4 and 10 below the shoulder, both turned 180 degrees about x
+    np.testing.assert_allclose(obs[:, L["upper_position"]], [[0, 0, -4]] * 20, atol=1e-5)
     np.testing.assert_allclose(obs[:, L["forearm_position"]], [[0, 0, -10]] * 20, atol=1e-5)
     np.testing.assert_allclose(obs[:, L["hand_position"]], [[0, 0, -13]] * 20, atol=1e-5)
-    np.testing.assert_allclose(obs[:, L["upper_quaternion"]], [[0, 0, 0, 1]] * 20, atol=1e-6)
+    for name in ("upper_quaternion", "forearm_quaternion"):
+        np.testing.assert_allclose(obs[:, L[name]], [[1, 0, 0, 0]] * 20, atol=1e-6)
     for name in ("upper_angular_velocity", "upper_velocity", "forearm_angular_velocity", "forearm_velocity"):
         np.testing.assert_allclose(obs[:, L[name]], 0, atol=1e-6)
 
@@ -193,12 +195,13 @@ def test_bad_constructor_arguments_are_value_errors(kwargs):
         rl.ReacherEnv(**kwargs)
 
 
-def test_render_is_an_rgb_picture_showing_the_green_goals(env):
+def test_render_is_an_rgb_picture_showing_the_goals_red_until_a_hand_is_in(env):
     env.reset(seed=9)
     image = env.render(160, 120)
     assert image.shape == (120, 160, 3) and image.dtype == np.uint8
     r, g, b = (image[..., i].astype(int) for i in range(3))
-    assert ((g > r + 60) & (g > b + 60)).sum() > 20  # goal spheres are green
+    assert ((r > g + 60) & (r > b + 60)).sum() > 20  # goal spheres are red while no hand is in them
+    assert ((g > r + 60) & (g > b + 60)).sum() == 0
     assert (image < 250).any(axis=2).mean() > 0.01  # and there is more than white background
 
 
@@ -213,7 +216,43 @@ def test_nothing_from_pybullets_c_code_reaches_the_output():
 
 def test_random_actions_score_near_zero(env):
     scores, _, _ = run_episode(env, rl.random_policy(env, seed=0), seed=10)
-    assert 0.0 <= scores.mean() < 1.5  # a solved agent scores 30 or more
+    assert 0.0 <= scores.mean() < 1.0  # a solved agent scores 30 or more
+
+
+def test_goals_start_at_whole_degrees(env):
+    obs, _ = env.reset(seed=13)
+    goal = obs[:, rl.OBSERVATION_LAYOUT["goal_position"]]
+    degrees = np.degrees(np.arctan2(goal[:, 1], goal[:, 0])) % 360
+    np.testing.assert_allclose(degrees, np.round(degrees), atol=1e-3)  # Random.Range(0, 360) on integers
+
+
+def test_the_forearm_carries_the_hands_mass_as_unity_derives_it(env):
+    dynamics = env.segment_dynamics()
+    upper, forearm = dynamics["upper"], dynamics["forearm"]
+    assert upper["mass"] == forearm["mass"] == 1.0
+    assert upper["centre_of_mass"] == pytest.approx(4.0)
+    np.testing.assert_allclose(upper["inertia"], [2.7507, 2.7507, 0.1221], atol=1e-4)  # 18.75 about the shoulder
+    # capsule from the elbow to the hand, plus the hand's sphere of radius 1, at one density
+    assert forearm["centre_of_mass"] == pytest.approx(4.4545, abs=1e-4)
+    np.testing.assert_allclose(forearm["inertia"], [3.8589, 3.8589, 0.2568], atol=1e-4)
+    assert forearm["inertia"][0] + forearm["centre_of_mass"] ** 2 == pytest.approx(23.70, abs=0.01)
+
+
+def test_no_segment_turns_faster_than_seven_radians_per_second_under_maximal_torques():
+    with rl.ReacherEnv(20, seed=0, max_steps=300) as env:
+        obs, _ = env.reset(seed=0)
+        L = rl.OBSERVATION_LAYOUT
+        signs = np.random.default_rng(0).choice([-1.0, 1.0], (20, 4))
+        fastest = 0.0
+        for t in range(300):
+            flip = np.where((t // np.array([7, 11, 5, 13])) % 2 == 0, 1.0, -1.0)  # bang-bang at full torque
+            obs = env.step(signs * flip)[0]
+            speeds = [np.linalg.norm(obs[:, L[name]], axis=1) for name in
+                      ("upper_angular_velocity", "forearm_angular_velocity")]
+            fastest = max(fastest, *(s.max() for s in speeds))
+        assert 6.9 < fastest <= 7.0 + 1e-3  # the cap is reached, and holds
+        _, qd = env.joint_states()
+        assert np.isfinite(qd).all()
 
 
 def test_scripted_controller_solves_the_task(env):
