@@ -1351,9 +1351,10 @@ class DDPGConfig:
     """Environment steps between learning phases."""
     learn_times: int = 1
     """Learning updates per learning phase (seeds/004 used 10 every 20 steps)."""
-    learn_slowdown: int | None = 10
+    learn_slowdown: int | None = 30
     """Every this many episodes, learn half as often (learn_every doubles, up to learn_every_max):
-    updates matter most while the buffer is small, and cost most once the policy is good. None: never."""
+    updates matter most while the buffer is small, and cost most once the policy is good. None: never.
+    (30 since the original's arm: with 10, seed 0 first scored 30 at episode 43, with 30 at 29.)"""
     learn_every_max: int = 16
     """The largest learn_every that learn_slowdown reaches."""
     grad_clip: float | None = 1.0
