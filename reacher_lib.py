@@ -313,7 +313,7 @@ class ReacherEnv:
             pb.changeDynamics(body, link, localInertiaDiagonal=np.broadcast_to(inertia, 3).tolist(),
                               physicsClientId=c)
         # PyBullet's own drag on a multibody is quadratic in the speed; the original's is linear, so
-        # it is switched off here and applied as a torque on each body (`_joint_torques`).
+        # it is switched off here and applied as a torque on each body (`_body_torques`).
         pb.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
         # Joints come with a velocity motor that would brake them; switch it off for torque control.
         pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * count, physicsClientId=c)
@@ -353,16 +353,17 @@ class ReacherEnv:
         if self._steps >= self.max_steps:
             raise RuntimeError(f"the episode ended after {self.max_steps} steps: call reset() to start another")
         actions = MAX_TORQUE * np.clip(self._check_actions(actions), -1.0, 1.0)
+        pushes = _body_torques(self._frames, self._qd, actions)
         substeps = PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
         for k in range(substeps):
             # The original pushes each body about the world's axes on every physics step, so the
             # map to joint torques follows the pose; PyBullet clears torques after each step.
-            self._write_torques(_joint_torques(self._frames, self._qd, actions))
+            self._write_torques(_joint_torques(self._frames, *pushes))
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
             self._frames = _arm_frames(self._q)
-            capped = _capped(self._q, self._qd, self._frames)
+            capped = _capped(self._qd, self._frames)
             if capped is not None:
                 self._qd = capped
                 self._write_joint_states()
@@ -543,17 +544,25 @@ class _ArmFrames(NamedTuple):
     axes: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     upper_z: np.ndarray
     forearm_z: np.ndarray
+    cos: np.ndarray  # (4, n): of the joint angles
+    sin: np.ndarray
 
 
 def _arm_frames(q: np.ndarray) -> _ArmFrames:
-    c0, c1, c2, c3 = np.cos(q).T
-    s0, s1, s2, s3 = np.sin(q).T
+    cos, sin = np.cos(q).T, np.sin(q).T
+    c0, c1, c2, c3 = cos
+    s0, s1, s2, s3 = sin
     x = np.array([c1, s0 * s1, -c0 * s1])  # the upper segment's hinge frame: the elbow's first axis
     y = np.array([np.zeros_like(c0), c0, s0])  # the shoulder's second axis, Rx(q0) y
     z = np.array([s1, -s0 * c1, c0 * c1])
     world_x = np.zeros_like(x)
     world_x[0] = 1.0
-    return _ArmFrames((world_x, y, x, c2 * y + s2 * z), z, s3 * x - s2 * c3 * y + c2 * c3 * z)
+    return _ArmFrames((world_x, y, x, c2 * y + s2 * z), z, s3 * x - s2 * c3 * y + c2 * c3 * z, cos, sin)
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v for vectors (3, n): written out, four times faster than np.cross on 20 arms."""
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
 
 
 def _hand_positions(frames: _ArmFrames) -> np.ndarray:
@@ -568,33 +577,47 @@ def _spins(frames: _ArmFrames, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return upper, upper + qd[:, 2] * a2 + qd[:, 3] * a3
 
 
-def _joint_torques(frames: _ArmFrames, qd: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """Joint torques (n, 4) for world torques `actions` (n, 4: x and y on the upper segment, then on
-    the forearm), plus the original's angular drag on each body.
+def _body_torques(frames: _ArmFrames, qd: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World torques (3, n) on the upper segment and on the forearm: the actions (n, 4: about x
+    and y on the upper segment, then on the forearm, already times MAX_TORQUE) plus the original's
+    angular drag.
 
-    A torque on a body reaches a joint as its component along that joint's axis: the shoulder feels
-    both bodies', the elbow the forearm's alone. Unity's angular drag scales each body's angular
-    velocity by 1 - 0.05 dt per physics step, after which the joint solver carries the bodies on
-    together; to first order in dt that is the torque -0.05 I w on each body, applied here.
+    Unity's angular drag scales each body's angular velocity by 1 - 0.05 dt per physics step, after
+    which the joint solver carries the bodies on together; to first order in dt that is the torque
+    -0.05 I w on each body. It is taken at the start of a step and held for its 4 physics steps,
+    like the action: over 0.08 s the drag changes by far less than its own small size.
     """
-    a0, a1, a2, a3 = frames.axes
     upper, forearm = np.zeros((3, len(qd))), np.zeros((3, len(qd)))
     upper[:2], forearm[:2] = actions[:, :2].T, actions[:, 2:].T
     for torque, spin, z, inertia in zip((upper, forearm), _spins(frames, qd), (frames.upper_z, frames.forearm_z),
                                         (UPPER_INERTIA, FOREARM_INERTIA)):
         torque -= ANGULAR_DRAG * (inertia[0] * spin + (inertia[2] - inertia[0]) * (z * spin).sum(axis=0) * z)
+    return upper, forearm
+
+
+def _joint_torques(frames: _ArmFrames, upper: np.ndarray, forearm: np.ndarray) -> np.ndarray:
+    """Joint torques (n, 4) for world torques (3, n) on the two bodies: a torque on a body reaches
+    a joint as its component along that joint's axis; the shoulder feels both bodies', the elbow
+    the forearm's alone."""
+    a0, a1, a2, a3 = frames.axes
     both = upper + forearm
     return np.column_stack([(a0 * both).sum(axis=0), (a1 * both).sum(axis=0),
                             (a2 * forearm).sum(axis=0), (a3 * forearm).sum(axis=0)])
 
 
 def _torque_map(q: np.ndarray) -> np.ndarray:
-    """(n, 4, 4) matrices B with joint torques = B @ world torques, at angles q (`_joint_torques` without drag)."""
-    frames, still = _arm_frames(q), np.zeros_like(q)
-    return np.stack([_joint_torques(frames, still, np.eye(4)[[i] * len(q)]) for i in range(4)], axis=-1)
+    """(n, 4, 4) matrices B with joint torques = B @ (world torques x, y on the upper segment, then
+    on the forearm), at angles q."""
+    frames = _arm_frames(q)
+    columns = []
+    for body, axis in ((0, 0), (0, 1), (1, 0), (1, 1)):
+        pushes = [np.zeros((3, len(q))), np.zeros((3, len(q)))]
+        pushes[body][axis] = 1.0
+        columns.append(_joint_torques(frames, *pushes))
+    return np.stack(columns, axis=-1)
 
 
-def _capped(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> np.ndarray | None:
+def _capped(qd: np.ndarray, frames: _ArmFrames) -> np.ndarray | None:
     """Joint speeds (n, 4) with each segment's world angular speed capped at 7 rad/s, or None if
     no segment is over the cap.
 
@@ -602,27 +625,30 @@ def _capped(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> np.ndarray | N
     the joints hold the state: the shoulder's speeds follow the upper segment's exactly; the
     elbow's are the forearm's new turn relative to the upper segment, projected onto the elbow's
     two axes (the part they cannot hold is the locked twist), and shortened further in the rare
-    case that the projection leaves the forearm above the cap.
+    case that the projection leaves the forearm above the cap. The work is done in the upper
+    segment's hinge frame, where world x reads (c1, 0, s1), the shoulder's second axis (0, 1, 0)
+    and the elbow's axes (1, 0, 0) and (0, c2, s2): it needs only q1 and q2.
     """
-    cap2 = MAX_ANGULAR_SPEED**2
-    upper, forearm = _spins(frames, qd)
-    speed2 = (upper * upper).sum(axis=0), (forearm * forearm).sum(axis=0)
-    if speed2[0].max() <= cap2 and speed2[1].max() <= cap2:
+    cap2, (w0, w1, w2, w3) = MAX_ANGULAR_SPEED**2, qd.T
+    c1, c2, s1, s2 = frames.cos[1], frames.cos[2], frames.sin[1], frames.sin[2]
+    fx, fy, fz = w0 * c1 + w2, w1 + w3 * c2, w0 * s1 + w3 * s2  # the forearm's turn; the upper's is (w0 c1, w1, w0 s1)
+    upper2, forearm2 = w0 * w0 + w1 * w1, fx * fx + fy * fy + fz * fz
+    if upper2.max() <= cap2 and forearm2.max() <= cap2:
         return None
-    k_upper, k_forearm = (np.minimum(1.0, MAX_ANGULAR_SPEED / np.sqrt(np.maximum(s, 1e-24))) for s in speed2)
-    upper = upper * k_upper
-    _, _, elbow_1, elbow_2 = frames.axes
-    turn = forearm * k_forearm - upper
-    elbow = np.array([(elbow_1 * turn).sum(axis=0), (elbow_2 * turn).sum(axis=0)])
-    turn = elbow[0] * elbow_1 + elbow[1] * elbow_2
+    k_upper = np.sqrt(np.minimum(1.0, cap2 / np.maximum(upper2, 1e-24)))
+    k_forearm = np.sqrt(np.minimum(1.0, cap2 / np.maximum(forearm2, 1e-24)))
+    ux, uy, uz = k_upper * w0 * c1, k_upper * w1, k_upper * w0 * s1
+    dx, dy, dz = k_forearm * fx - ux, k_forearm * fy - uy, k_forearm * fz - uz
+    elbow_1, elbow_2 = dx, dy * c2 + dz * s2  # the turn the elbow can hold, along (1, 0, 0) and (0, c2, s2)
     # |upper + t turn| = cap where t = 1 is too fast; |upper| <= cap, so such a t in (0, 1) exists
-    over = upper + turn
-    over = (over * over).sum(axis=0) > cap2
+    a = elbow_1 * elbow_1 + elbow_2 * elbow_2
+    b = 2 * (ux * elbow_1 + (uy * c2 + uz * s2) * elbow_2)
+    rest = k_upper * k_upper * upper2 - cap2
+    over = a + b + rest > 0
     if over.any():
-        a, b, rest = (turn * turn).sum(axis=0), 2 * (upper * turn).sum(axis=0), (upper * upper).sum(axis=0) - cap2
         t = (-b + np.sqrt(np.maximum(b * b - 4 * a * rest, 0.0))) / np.maximum(2 * a, 1e-24)
-        elbow = elbow * np.where(over, np.clip(t, 0.0, 1.0), 1.0)
-    return np.column_stack([qd[:, :2] * k_upper[:, None], elbow.T])
+        elbow_1, elbow_2 = (np.where(over, t * e, e) for e in (elbow_1, elbow_2))
+    return np.column_stack([w0 * k_upper, w1 * k_upper, elbow_1, elbow_2])
 
 
 def _quaternion_of_hinges(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -633,8 +659,8 @@ def _quaternion_of_hinges(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _quaternion_product(p: np.ndarray, r: np.ndarray) -> np.ndarray:
     """p r for quaternions (n, 4), x y z w: the rotation r, then p."""
-    pv, pw, rv, rw = p[:, :3], p[:, 3:], r[:, :3], r[:, 3:]
-    return np.column_stack([pw * rv + rw * pv + np.cross(pv, rv), pw * rw - (pv * rv).sum(axis=1, keepdims=True)])
+    pv, pw, rv, rw = p[:, :3].T, p[:, 3], r[:, :3].T, r[:, 3]
+    return np.column_stack([(pw * rv + rw * pv + _cross(pv, rv)).T, pw * rw - (pv * rv).sum(axis=0)])
 
 
 def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> tuple[tuple, tuple]:
@@ -646,9 +672,9 @@ def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> tuple[
     turn_upper = _quaternion_of_hinges(q[:, 0] + np.pi, -q[:, 1])  # K Rx(pi) = Rx(q0 + pi) Ry(-q1)
     turn_forearm = _quaternion_product(turn_upper, _quaternion_of_hinges(q[:, 2], -q[:, 3]))
     upper = ((-UPPER_CENTRE * frames.upper_z).T, turn_upper, spin_upper.T,
-             np.cross(spin_upper, -UPPER_COM * frames.upper_z, axis=0).T)
+             _cross(spin_upper, -UPPER_COM * frames.upper_z).T)
     forearm = ((elbow - FOREARM_CENTRE * frames.forearm_z).T, turn_forearm, spin_forearm.T,
-               (np.cross(spin_upper, elbow, axis=0) + np.cross(spin_forearm, -FOREARM_COM * frames.forearm_z, axis=0)).T)
+               (_cross(spin_upper, elbow) - FOREARM_COM * _cross(spin_forearm, frames.forearm_z)).T)
     return upper, forearm
 
 
