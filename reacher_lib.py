@@ -807,9 +807,12 @@ def evaluate(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], episod
 def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 5) -> dict:
     """Time `steps` environment steps, and bare PyBullet stepping of the same bodies, in one run.
 
-    Both are the best of `repeats` runs (the least disturbed by other work on the machine). The
+    The two are timed alternately, `repeats` times each; the times are the best runs (the least
+    disturbed by other work on the machine) and the ratio is the median of the repeats' ratios. The
     bare run is what any torque-driven PyBullet simulation of these bodies must do: set the same
-    torques and call `stepSimulation`, 4 times per environment step, with no state reads.
+    torques and call `stepSimulation`, 4 times per environment step, with no state reads and no
+    speed cap. The actions are held fixed, so the arms spin up to the speed cap and stay there:
+    the environment's most expensive case (the cap's joint-state write happens every physics step).
     """
     with ReacherEnv(num_arms, seed=0) as env:
         actions = random_policy(env, seed=0)(None) * 0.5
@@ -819,18 +822,16 @@ def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 
             for _ in range(steps):
                 env.step(actions)
 
-        torques = [(actions[arms] * MAX_TORQUE).ravel().tolist() for arms in env._arm_slices]
+        torques = MAX_TORQUE * actions
 
         def run_bare() -> None:
             env.reset()
             for _ in range(steps * PHYSICS_STEPS_PER_STEP):
-                for body, joints, forces in zip(env._bodies, env._joints, torques):
-                    pb.setJointMotorControlArray(body, joints, pb.TORQUE_CONTROL, forces=forces,
-                                                 physicsClientId=env._client)
+                env._write_torques(torques)
                 pb.stepSimulation(physicsClientId=env._client)
 
-        env_seconds = _best_time(run_env, repeats)
-        bare_seconds = _best_time(run_bare, repeats)
+        times = np.array([[_best_time(run, 1) for run in (run_env, run_bare)] for _ in range(repeats)])
+    env_seconds, bare_seconds = times.min(axis=0)
     return {
         "num_arms": num_arms,
         "steps": steps,
@@ -838,7 +839,7 @@ def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 
         "arm_steps_per_second": steps * num_arms / env_seconds,
         "episode_seconds": env_seconds * MAX_STEPS / steps,
         "bare_physics_steps_per_second": steps * PHYSICS_STEPS_PER_STEP / bare_seconds,
-        "env_over_bare": env_seconds / bare_seconds,
+        "env_over_bare": float(np.median(times[:, 0] / times[:, 1])),
     }
 
 
