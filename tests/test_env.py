@@ -311,3 +311,19 @@ def test_more_arms_than_one_body_holds_work_alike():
     scores = rl.evaluate(env, rl.scripted_policy(env), episodes=1, seed=0)[0]
     assert scores[:25].min() > 1.0 and scores[25:].min() > 1.0  # arms of both bodies reach their goals
     env.close()
+
+
+def test_a_push_from_rest_accelerates_the_arm_as_its_mass_matrix_predicts():
+    # Hanging at rest, a push of 150 about x on the upper segment alone. About the x axes, with the
+    # forearm's centre of mass c = 4.45 from the elbow and I its inertia across: H = [[18.75 + I +
+    # (7 + c)^2, I + c (7 + c)], [I + c (7 + c), I + c^2]], and the joints' accelerations are
+    # H^-1 (150, 0): the shoulder speeds up, the elbow is thrown back.
+    c, inertia = rl.FOREARM_COM, rl.FOREARM_INERTIA[0]
+    H = np.array([[18.7507 + inertia + (7 + c) ** 2, inertia + c * (7 + c)], [inertia + c * (7 + c), inertia + c**2]])
+    expected = np.linalg.solve(H, [150.0, 0.0])
+    with rl.ReacherEnv(1, seed=0) as env:
+        env.reset(seed=0)
+        env.step([[1.0, 0.0, 0.0, 0.0]])  # 4 physics steps of 0.02 s from rest
+        _, qd = env.joint_states()
+    np.testing.assert_allclose(qd[0, [0, 2]] / 0.08, expected, rtol=0.03)
+    np.testing.assert_allclose(qd[0, [1, 3]], 0.0, atol=1e-9)
