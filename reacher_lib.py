@@ -35,6 +35,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable, Iterator, NamedTuple
 
@@ -1696,7 +1697,9 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # e.g. torch's note on a pickle protocol it does not expect
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # not a torch file, or it holds objects beyond tensors and plain data
         raise ValueError(f"{path} is not a reacher_lib checkpoint ({type(exc).__name__})") from None
     if not isinstance(state, dict) or "format" not in state:
@@ -1770,6 +1773,23 @@ class TrainingHistory:
     """True if training stopped at Ctrl-C."""
     physics_seconds: float = 0.0
     """The part of wall_seconds spent in the environment's `step` (over every run when resumed)."""
+
+    def write_csv(self, path: str | os.PathLike) -> None:
+        """One row per episode: its number, score, window mean and every arm's score."""
+        with open(path, "w") as f:
+            f.write("episode,score,window_mean," + ",".join(f"arm_{i}" for i in range(self.arm_scores.shape[1])) + "\n")
+            for i, (row, score, mean) in enumerate(zip(self.arm_scores, self.episode_scores, self.window_means)):
+                f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + "\n")
+
+    def summary(self) -> dict:
+        """The run's totals as plain numbers, for `summary.json`."""
+        return {
+            "solved_at": self.solved_at, "episodes": len(self.episode_scores),
+            "final_window_mean": float(self.window_means[-1]) if len(self.window_means) else None,
+            "wall_seconds": round(self.wall_seconds, 1), "env_steps": self.env_steps, "updates": self.updates,
+            "interrupted": self.interrupted, "physics_seconds": round(self.physics_seconds, 1),
+            "physics_share": round(self.physics_seconds / max(self.wall_seconds, 1e-9), 3),
+        }
 
 
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, threshold: float = 30.0,
@@ -2321,36 +2341,50 @@ def _cmd_train(args: argparse.Namespace) -> None:
     config = args.config
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    os.makedirs(args.out, exist_ok=True)
+    out = args.resume or args.out
+    checkpoint = os.path.join(out, "checkpoint.pt")
+    if args.resume:  # the run goes on with its own configuration
+        try:
+            config = DDPGConfig(**_load_checkpoint(checkpoint)["agent"]["config"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            sys.exit(f"reacher_lib.py: train --resume: {out}/checkpoint.pt is not a training run to resume: {exc}")
+    try:
+        os.makedirs(out, exist_ok=True)
+        _check_writable(out)
+    except OSError as exc:
+        sys.exit(f"reacher_lib.py: train: cannot write to {out}: {exc.strerror or exc}")
     with ReacherEnv(seed=args.seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=args.seed)
-        history = train(env, agent, args.max_episodes, checkpoint=os.path.join(args.out, "checkpoint.pt"),
-                        progress=not args.quiet)
-        agent.save(os.path.join(args.out, "agent.pt"), optimizers=False)  # the trained agent alone, small
-    with open(os.path.join(args.out, "scores.csv"), "w") as f:
-        arms = history.arm_scores.shape[1]
-        f.write("episode,score,window_mean," + ",".join(f"arm_{i}" for i in range(arms)) + "\n")
-        for i, (row, score, mean) in enumerate(zip(history.arm_scores, history.episode_scores, history.window_means)):
-            f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + "\n")
+        try:
+            history = train(env, agent, args.max_episodes, checkpoint=checkpoint, resume=bool(args.resume),
+                            progress=not args.quiet)
+        except ValueError as exc:  # for example a checkpoint of another configuration or arm
+            sys.exit(f"reacher_lib.py: train: {exc}")
+        agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
+    history.write_csv(os.path.join(out, "scores.csv"))
     fig = plt.figure(figsize=(8, 4))
     plot_scores(history, ax=fig.gca())
-    fig.savefig(os.path.join(args.out, "scores.png"), dpi=100, bbox_inches="tight")
+    fig.savefig(os.path.join(out, "scores.png"), dpi=100, bbox_inches="tight")
     plt.close(fig)
-    summary = {
-        "solved_at": history.solved_at, "episodes": len(history.episode_scores),
-        "final_window_mean": float(history.window_means[-1]), "wall_seconds": round(history.wall_seconds, 1),
-        "env_steps": history.env_steps, "updates": history.updates, "interrupted": history.interrupted,
-        "physics_seconds": round(history.physics_seconds, 1),
-        "physics_share": round(history.physics_seconds / max(history.wall_seconds, 1e-9), 3),
-        "peak_memory_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "seed": args.seed, "config": dataclasses.asdict(config), "torch_threads": torch.get_num_threads(),
-        "command": "python reacher_lib.py " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None,
-    }
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
+    summary = {**history.summary(),
+               "peak_memory_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+               "seed": args.seed, "config": dataclasses.asdict(config), "torch_threads": torch.get_num_threads(),
+               "resumed": bool(args.resume), "command": "python reacher_lib.py " + " ".join(args.argv)}
+    with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
-    print(f"{solved}: {summary['episodes']} episodes, {summary['wall_seconds'] / 60:.1f} minutes,"
-          f" last {min(100, summary['episodes'])}-episode mean {summary['final_window_mean']:.2f}; wrote {args.out}/")
+    window = "" if summary["final_window_mean"] is None else \
+        f", last {min(100, summary['episodes'])}-episode mean {summary['final_window_mean']:.2f}"
+    print(f"{solved}: {summary['episodes']} episodes, {summary['wall_seconds'] / 60:.1f} minutes{window}; wrote {out}/")
+    if history.interrupted:  # Ctrl-C: everything is saved; tell the shell it was interrupted
+        print(f"interrupted: continue with `python reacher_lib.py train --resume {out}`", file=sys.stderr)
+        sys.exit(130)
+
+
+def _check_writable(folder: str) -> None:
+    """Raise OSError now, rather than after minutes of training, if `folder` takes no files."""
+    with tempfile.NamedTemporaryFile(dir=folder):
+        pass
 
 
 def _load_agent(path: str) -> DDPGAgent:
@@ -2377,6 +2411,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 
 def _cmd_render(args: argparse.Namespace) -> None:
     agent = _load_agent(args.checkpoint)
+    folder = os.path.dirname(os.path.abspath(args.out))
+    try:  # a missing folder is made; an unwritable one is said now, not after the recording
+        os.makedirs(folder, exist_ok=True)
+        _check_writable(folder)
+    except OSError as exc:
+        sys.exit(f"reacher_lib.py: render: cannot write {args.out}: {exc.strerror or exc}")
     with ReacherEnv(agent.num_arms, seed=args.seed) as env:
         recording = record_episode(env, greedy_policy(agent), seed=args.seed, steps=args.steps, every=args.every)
     save_gif(recording["frames"], args.out)
@@ -2473,6 +2513,8 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--set", type=_config_setting, action="append", default=[], metavar="FIELD=VALUE",
                            help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable)")
     train_cmd.add_argument("--threads", type=_positive_int, help="torch threads (default: torch's choice)")
+    train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
+                           " (an interrupted or finished `train --out DIR`; give it the same --seed and --set)")
     train_cmd.set_defaults(run=_cmd_train)
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
     evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
@@ -2507,9 +2549,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = argv
     if args.command == "train":
+        if args.resume and args.set:
+            parser.error("train --resume continues the run with its own DDPGConfig: drop --set")
         try:
             args.config = DDPGConfig(**dict(args.set))
         except (ValueError, TypeError) as exc:

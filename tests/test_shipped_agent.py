@@ -84,3 +84,69 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert summary["torch_threads"] == 1 and "--set batch_size=128" in summary["command"]
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert rows[0].startswith("episode,score,window_mean,arm_0") and len(rows) == 3
+    assert summary["resumed"] is False
+    # --resume DIR goes on from DIR/checkpoint.pt, with the run's own configuration
+    done = run_cli("train", "--resume", str(tmp_path), "--max-episodes", "3", "--quiet", "--threads", "1", timeout=900)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["episodes"] == 3 and summary["resumed"] is True and summary["config"]["batch_size"] == 128
+    assert len((tmp_path / "scores.csv").read_text().splitlines()) == 4
+
+
+def test_cli_train_refuses_bad_folders_and_resume_with_set_in_one_line(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    done = run_cli("train", "--max-episodes", "1", "--out", str(blocker / "run"), "--quiet")
+    assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "cannot write" in done.stderr
+    done = run_cli("train", "--resume", str(tmp_path), "--quiet")
+    assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "not a training run" in done.stderr
+    done = run_cli("train", "--resume", str(tmp_path), "--set", "n_step=1")
+    assert done.returncode == 2 and "usage:" in done.stderr and "drop --set" in done.stderr
+
+
+def test_cli_train_stops_at_ctrl_c_saves_and_exits_130(tmp_path):
+    import signal
+    import time
+
+    process = subprocess.Popen([sys.executable, os.path.join(ROOT, "reacher_lib.py"), "train", "--out", str(tmp_path),
+                                "--quiet", "--threads", "1", "--max-episodes", "50"], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(15)  # past the imports and the environment's start, into the first episodes
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=300)
+    assert process.returncode == 130, err
+    assert "--resume" in err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] is True and (tmp_path / "checkpoint.pt").is_file()
+
+
+def test_cli_render_makes_a_missing_folder_and_refuses_an_unwritable_one(tmp_path):
+    out = tmp_path / "new" / "folder" / "arms.gif"
+    done = run_cli("render", "--out", str(out), "--steps", "10", "--every", "10")
+    assert done.returncode == 0, done.stderr
+    assert out.is_file()
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if os.access(locked, os.W_OK):  # root writes anywhere: use a path under a file instead
+            target = tmp_path / "a_file"
+            target.write_text("x")
+            bad = str(target / "arms.gif")
+        else:
+            bad = str(locked / "arms.gif")
+        done = run_cli("render", "--out", bad, "--steps", "10")
+        assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "cannot write" in done.stderr
+    finally:
+        locked.chmod(0o700)
+
+
+def test_cli_refuses_a_plain_pickle_without_torchs_warning(tmp_path):
+    import pickle
+
+    path = tmp_path / "pickled.pt"
+    with open(path, "wb") as f:
+        pickle.dump({"format": "reacher_lib.agent/1"}, f, protocol=5)
+    done = run_cli("evaluate", str(path))
+    assert done.returncode != 0 and done.stderr.strip().count("\n") == 0, done.stderr
+    assert "not a reacher_lib checkpoint" in done.stderr and "Warning" not in done.stderr
