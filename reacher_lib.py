@@ -126,6 +126,8 @@ PHYSICS_DT = 0.02  # seconds per physics step
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
+SOLVE_THRESHOLD = 30.0  # solved: the mean episode score over SOLVE_WINDOW consecutive episodes reaches this
+SOLVE_WINDOW = 100
 ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fewer than 128 joints
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
 #: Version of the arm's dynamics. Checkpoints record it; one trained on another version is refused.
@@ -792,8 +794,7 @@ def evaluate(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], episod
     An arm's score is the undiscounted sum of its rewards over the episode; the episode's score
     is their mean over arms. `seed` seeds the first reset, later episodes follow from it.
     """
-    if not isinstance(episodes, (int, np.integer)) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    episodes = _check_positive_int(episodes, "episodes")
     scores = np.zeros((episodes, env.num_arms))
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed if episode == 0 else None)
@@ -882,8 +883,7 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, obs_size: int, action_size: int, seed: int | None = None) -> None:
         for name, value in (("capacity", capacity), ("obs_size", obs_size), ("action_size", action_size)):
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            _check_positive_int(value, name)
         self.capacity = int(capacity)
         self.obs = np.zeros((capacity, obs_size), dtype=np.float32)
         self.actions = np.zeros((capacity, action_size), dtype=np.float32)
@@ -923,8 +923,7 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> Batch:
         """`batch_size` transitions drawn uniformly with replacement, as a `Batch` of tensors."""
-        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        _check_positive_int(batch_size, "batch_size")
         if batch_size > self._size:
             raise ValueError(f"cannot sample {batch_size} transitions: the buffer holds {self._size}")
         index = self._rng.integers(0, self._size, batch_size)
@@ -1404,9 +1403,7 @@ class DDPGConfig:
                 raise ValueError(f"DDPGConfig.{field} must be {allowed}, got {getattr(self, field)!r}")
 
         def positive_int(field: str) -> None:
-            value = getattr(self, field)
-            need(isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1,
-                 field, "a positive integer")
+            _check_positive_int(getattr(self, field), f"DDPGConfig.{field}")
 
         for field in ("buffer_size", "batch_size", "n_step", "learn_every", "learn_times", "policy_delay",
                       "learn_every_max"):
@@ -1723,9 +1720,8 @@ class ScoreTracker:
     episodes before the winning window.)
     """
 
-    def __init__(self, threshold: float = 30.0, window: int = 100) -> None:
-        if not isinstance(window, (int, np.integer)) or window < 1:
-            raise ValueError(f"window must be a positive integer, got {window!r}")
+    def __init__(self, threshold: float = SOLVE_THRESHOLD, window: int = SOLVE_WINDOW) -> None:
+        _check_positive_int(window, "window")
         if not math.isfinite(threshold):
             raise ValueError(f"threshold must be a finite number, got {threshold!r}")
         self.threshold, self.window = float(threshold), int(window)
@@ -1773,6 +1769,8 @@ class TrainingHistory:
     """True if training stopped at Ctrl-C."""
     physics_seconds: float = 0.0
     """The part of wall_seconds spent in the environment's `step` (over every run when resumed)."""
+    window: int = SOLVE_WINDOW
+    """The number of episodes the solve criterion averages."""
 
     def write_csv(self, path: str | os.PathLike) -> None:
         """One row per episode: its number, score, window mean and every arm's score."""
@@ -1792,8 +1790,8 @@ class TrainingHistory:
         }
 
 
-def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, threshold: float = 30.0,
-          window: int = 100, stop_when_solved: bool = True, checkpoint: str | os.PathLike | None = None,
+def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, threshold: float = SOLVE_THRESHOLD,
+          window: int = SOLVE_WINDOW, stop_when_solved: bool = True, checkpoint: str | os.PathLike | None = None,
           checkpoint_every: int = 10, resume: bool = False, progress: bool = True) -> TrainingHistory:
     """Train `agent` on `env` for up to `max_episodes` episodes; stop when solved unless told to go on.
 
@@ -1804,8 +1802,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
     and leaves the last good checkpoint in place.
     """
     for name, value in (("max_episodes", max_episodes), ("checkpoint_every", checkpoint_every)):
-        if not isinstance(value, (int, np.integer)) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        _check_positive_int(value, name)
     if (env.num_arms, env.observation_size, env.action_size) != (agent.num_arms, agent.obs_size, agent.action_size):
         raise ValueError(f"the agent is for {agent.num_arms} arms of ({agent.obs_size} obs, {agent.action_size}"
                          f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
@@ -1830,7 +1827,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
         scores = np.array(arm_rows).reshape(len(arm_rows), env.num_arms)
         return TrainingHistory(scores, np.array(tracker.episode_scores), np.array(tracker.window_means),
                                tracker.solved_at, past_seconds + time.perf_counter() - start, env_steps,
-                               agent.updates, interrupted, physics[0])
+                               agent.updates, interrupted, physics[0], tracker.window)
 
     def save() -> None:
         if checkpoint is not None:
@@ -2009,13 +2006,13 @@ def greedy_policy(agent: DDPGAgent) -> Callable[[np.ndarray], np.ndarray]:
     return lambda obs: agent.act(obs, explore=False)
 
 
-def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = 30.0, ax=None):
+def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLVE_THRESHOLD, ax=None):
     """Episode scores, their trailing window mean, the solve threshold and the solving episode."""
     ax = ax or plt.figure(figsize=(8, 4)).gca()
     scores, means = np.asarray(history.episode_scores), np.asarray(history.window_means)
     episodes = np.arange(1, len(scores) + 1)
     ax.plot(episodes, scores, color="tab:blue", alpha=0.6, label="episode score (mean over arms)")
-    ax.plot(episodes, means, color="tab:orange", lw=2, label="trailing mean of 100 episodes")
+    ax.plot(episodes, means, color="tab:orange", lw=2, label=f"trailing mean of {history.window} episodes")
     ax.axhline(threshold, color="green", ls="--", label=f"solved: +{threshold:g}")
     if history.solved_at:
         ax.axvline(history.solved_at, color="grey", ls=":", label=f"solved at episode {history.solved_at}")
@@ -2493,12 +2490,9 @@ def _config_setting(text: str) -> tuple[str, object]:
 
 def _positive_int(text: str) -> int:
     try:
-        value = int(text)
+        return _check_positive_int(int(text), "the value")
     except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -2514,7 +2508,7 @@ def build_parser() -> argparse.ArgumentParser:
                            help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable)")
     train_cmd.add_argument("--threads", type=_positive_int, help="torch threads (default: torch's choice)")
     train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
-                           " (an interrupted or finished `train --out DIR`; give it the same --seed and --set)")
+                           " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig")
     train_cmd.set_defaults(run=_cmd_train)
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
     evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
