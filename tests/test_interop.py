@@ -1,5 +1,7 @@
 """The course's UnityEnvironment drop-in, and the Gymnasium interfaces."""
 
+import os
+import sys
 import warnings
 
 import gymnasium as gym
@@ -244,3 +246,13 @@ def test_vector_env_truncates_every_arm_together_then_autoresets_on_the_next_ste
     assert not truncated.any() and np.all(rewards == 0)
     assert np.all(obs[:, 7:13] == 0) and np.all(obs[:, 20:26] == 0)  # a new episode: every arm at rest
     envs.close()
+
+
+def test_the_course_style_ddpg_script_runs_against_the_course_api(capsys):
+    # the learner-style agent the README's "How it differs" reports on: it must keep running here
+    sys.path.insert(0, os.path.dirname(__file__))
+    import course_style_ddpg
+
+    scores = course_style_ddpg.ddpg(n_episodes=2, seed=0, max_t=40)
+    assert len(scores) == 2 and all(0.0 <= s <= 40 * 0.04 for s in scores)
+    assert capsys.readouterr().out.count("Episode") == 2
