@@ -110,7 +110,9 @@ def test_cli_train_stops_at_ctrl_c_saves_and_exits_130(tmp_path):
 
     process = subprocess.Popen([sys.executable, os.path.join(ROOT, "reacher_lib.py"), "train", "--out", str(tmp_path),
                                 "--quiet", "--threads", "1", "--max-episodes", "50"], cwd=ROOT,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               # a job started in the background inherits SIGINT ignored: undo that, as a shell would
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(15)  # past the imports and the environment's start, into the first episodes
     process.send_signal(signal.SIGINT)
     out, err = process.communicate(timeout=300)
