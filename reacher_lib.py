@@ -703,20 +703,10 @@ def _rotate_into_upper_frame(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
     return np.stack([x * cb - z * sb, y, x * sb + z * cb], axis=-1)  # then Ry(b)^T
 
 
-def _hinge_pair(a: np.ndarray, b: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rx(a) Ry(b) v for vectors v (..., 3)."""
-    ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
-    x, y, z = v[..., 0] * cb + v[..., 2] * sb, v[..., 1], -v[..., 0] * sb + v[..., 2] * cb  # Ry(b)
-    return np.stack([x, y * ca - z * sa, y * sa + z * ca], axis=-1)  # then Rx(a)
-
-
 def arm_forward_kinematics(q: np.ndarray) -> np.ndarray:
-    """Hand positions (n, 3) relative to the shoulders for joint angles q (n, 4) in action order."""
+    """Hand positions (..., 3) relative to the shoulders for joint angles q (..., 4) in action order."""
     q = np.asarray(q, dtype=np.float64)
-    down = np.zeros(q.shape[:-1] + (3,))
-    down[..., 2] = -1.0
-    forearm = _hinge_pair(q[..., 2], q[..., 3], FOREARM_LENGTH * down)  # in the upper segment's frame
-    return _hinge_pair(q[..., 0], q[..., 1], UPPER_LENGTH * down + forearm)
+    return _hand_positions(_arm_frames(q.reshape(-1, 4))).reshape(q.shape[:-1] + (3,))
 
 
 def arm_inverse_kinematics(target: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
