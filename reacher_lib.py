@@ -3,7 +3,7 @@
 One module that reads top to bottom in the order the notebooks teach it:
 
 1. the environment: twenty two-jointed PyBullet arms reaching for circling goals, the baselines
-   and the speed benchmark;
+   and the episode loop (`rollout`);
 2. the replay buffer;
 3. exploration noise;
 4. the actor and the critic;
@@ -12,7 +12,8 @@ One module that reads top to bottom in the order the notebooks teach it:
 7. training and the solve criterion;
 8. evaluation, plots and pictures;
 9. using it from other code: the course's `UnityEnvironment`, and Gymnasium;
-10. the command line (`python reacher_lib.py --help`).
+10. where the time goes: the benchmarks;
+11. the command line (`python reacher_lib.py --help`).
 
 Each section depends only on those above it.
 
@@ -29,6 +30,7 @@ import collections
 import contextlib
 import ctypes
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -128,6 +130,8 @@ MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
 SOLVE_THRESHOLD = 30.0  # solved: the mean episode score over SOLVE_WINDOW consecutive episodes reaches this
 SOLVE_WINDOW = 100
+MAX_EPISODES = 300  # training's default budget (the default agent solves at 100 to 160)
+RENDER_MODES = (None, "rgb_array", "human")  # "human" opens PyBullet's window
 ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fewer than 128 joints
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
 #: Version of the arm's dynamics. Checkpoints record it; one trained on another version is refused.
@@ -187,21 +191,43 @@ OBSERVATION_BOUND = 1.01 * np.array(
     dtype=np.float32)
 
 
-def _check_positive_int(value, name: str) -> int:
-    """`value` as an int if it is a positive whole number (not a bool); otherwise a ValueError naming `name`."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+def _check_positive_int(value, name: str, minimum: int = 1) -> int:
+    """`value` as an int if it is a whole number (not a bool) of at least `minimum`; otherwise a
+    ValueError naming `name`."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        expected = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
     return int(value)
 
 
-def _check_env_options(goal_radius: float, goal_speed: float, render_mode: str | None) -> None:
-    """The checks every Reacher constructor makes of the options it passes on to `ReacherEnv`."""
-    if not goal_radius > 0:
-        raise ValueError(f"goal_radius must be > 0, got {goal_radius!r}")
-    if not goal_speed >= 0:
-        raise ValueError(f"goal_speed must be >= 0 (degrees per physics step), got {goal_speed!r}")
-    if render_mode not in (None, "rgb_array", "human"):
-        raise ValueError(f"render_mode must be None, 'rgb_array' or 'human', got {render_mode!r}")
+def _check_number(value, name: str, expected: str, ok: Callable[[float], bool] = math.isfinite) -> float:
+    """`value` as a float if it is a real number (not a bool) for which `ok` holds; otherwise a
+    ValueError saying "`name` must be `expected`". NaN fails every comparison, so it never passes."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not ok(float(value)):
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+    return float(value)
+
+
+def _check_choice(value, name: str, choices: tuple) -> None:
+    """A ValueError naming `name` and the allowed `choices` unless `value` is one of them."""
+    if not any(value == c and type(value) is type(c) for c in choices):  # True is not 1
+        raise ValueError(f"{name} must be {' or '.join(map(repr, choices))}, got {value!r}")
+
+
+def _check_layer_sizes(value, name: str) -> tuple[int, ...]:
+    """`value` as a tuple of ints if it is a non-empty sequence of positive layer sizes."""
+    if not isinstance(value, (tuple, list)) or not value \
+            or not all(isinstance(h, (int, np.integer)) and not isinstance(h, bool) and h >= 1 for h in value):
+        raise ValueError(f"{name} must be a non-empty sequence of positive layer sizes, got {value!r}")
+    return tuple(int(h) for h in value)
+
+
+def _check_goal_radius(value) -> float:
+    return _check_number(value, "goal_radius", "> 0", lambda v: 0 < v < math.inf)
+
+
+def _check_goal_speed(value) -> float:
+    return _check_number(value, "goal_speed", ">= 0 (degrees per physics step)", lambda v: 0 <= v < math.inf)
 
 
 class ReacherEnv:
@@ -240,11 +266,12 @@ class ReacherEnv:
         max_steps: int = MAX_STEPS,
     ) -> None:
         self.num_arms = _check_positive_int(num_arms, "num_arms")
-        _check_env_options(goal_radius, goal_speed, render_mode)
+        self.goal_radius = _check_goal_radius(goal_radius)
+        self.goal_speed = goal_speed  # checked by its setter
+        _check_choice(render_mode, "render_mode", RENDER_MODES)
         self.max_steps = _check_positive_int(max_steps, "max_steps")  # 1000 in the original; fewer for quick tests
-        self.goal_radius = float(goal_radius)
-        self.goal_speed = float(goal_speed)
         self.render_mode = render_mode
+        self.step_seconds = 0.0  # time spent in `step` since the environment was made: a hook for timing
         self._rng = np.random.default_rng(seed)
         with _quiet_c_output():
             self._client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
@@ -253,6 +280,15 @@ class ReacherEnv:
         self._frames = _arm_frames(self._q)
         self._in_goal = np.zeros(self.num_arms, dtype=bool)
         self._steps: int | None = None  # None until reset
+
+    @property
+    def goal_speed(self) -> float:
+        """The largest goal speed, degrees per physics step; each episode draws each arm's in +-it."""
+        return self._goal_speed
+
+    @goal_speed.setter
+    def goal_speed(self, value: float) -> None:
+        self._goal_speed = _check_goal_speed(value)
 
     # -- building the scene --------------------------------------------------------------------
 
@@ -350,6 +386,7 @@ class ReacherEnv:
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Apply `actions` (num_arms, 4) for 4 physics steps; return obs, reward, terminated, truncated, info."""
+        start = time.perf_counter()
         self._check_open()
         if self._steps is None:
             raise RuntimeError("call reset() before step()")
@@ -381,7 +418,18 @@ class ReacherEnv:
             self._place_goals()
         terminated = np.zeros(self.num_arms, dtype=bool)  # reaching is never over early
         truncated = np.full(self.num_arms, self._steps >= self.max_steps)
-        return self._observe(), reward, terminated, truncated, {"goal_distance": distance[-1]}
+        obs = self._observe()
+        self.step_seconds += time.perf_counter() - start
+        return obs, reward, terminated, truncated, {"goal_distance": distance[-1]}
+
+    def bare_physics_step(self, joint_torques: np.ndarray) -> None:
+        """Set joint torques (num_arms, 4) and advance PyBullet one physics step, and nothing else:
+        no drag, speed cap, state read, reward or observation. The cost any torque-driven PyBullet
+        simulation of these bodies must pay, for the benchmark; `reset()` before using `step` again."""
+        self._check_open()
+        self._steps = None  # the arms' model no longer matches the bodies
+        self._write_torques(np.asarray(joint_torques, dtype=np.float64))
+        pb.stepSimulation(physicsClientId=self._client)
 
     def torque_map(self) -> np.ndarray:
         """(num_arms, 4, 4) matrices B with joint torques = MAX_TORQUE * B @ action, for the current pose.
@@ -777,6 +825,34 @@ def random_policy(env: ReacherEnv, seed: int | None = None) -> Callable[[np.ndar
     return lambda obs: rng.uniform(-1.0, 1.0, (env.num_arms, env.action_size))
 
 
+class Transition(NamedTuple):
+    """One step of every arm: what the policy saw and did, and what came of it."""
+
+    obs: np.ndarray  # (n, 33)
+    actions: np.ndarray  # (n, 4)
+    rewards: np.ndarray  # (n,)
+    next_obs: np.ndarray  # (n, 33)
+    terminated: np.ndarray  # (n,) bool
+    truncated: np.ndarray  # (n,) bool
+
+
+def rollout(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
+            steps: int | None = None) -> Iterator[Transition]:
+    """One episode of `policy` (obs -> actions) on `env`, or its first `steps` steps, a step at a time.
+
+    The one episode loop of reacher_lib: evaluation, recording, training and the benchmarks all
+    run it. It resets `env` (with `seed`) and stops when every arm's episode has ended.
+    """
+    obs, _ = env.reset(seed=seed)
+    for _ in range(env.max_steps if steps is None else _check_positive_int(steps, "steps")):
+        actions = policy(obs)
+        next_obs, rewards, terminated, truncated, _ = env.step(actions)
+        yield Transition(obs, actions, rewards, next_obs, terminated, truncated)
+        if (terminated | truncated).all():
+            return
+        obs = next_obs
+
+
 def evaluate(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], episodes: int = 1,
              seed: int | None = None) -> np.ndarray:
     """Run `policy` (obs -> actions) for whole episodes; return the arm scores, (episodes, num_arms).
@@ -784,64 +860,11 @@ def evaluate(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], episod
     An arm's score is the undiscounted sum of its rewards over the episode; the episode's score
     is their mean over arms. `seed` seeds the first reset, later episodes follow from it.
     """
-    episodes = _check_positive_int(episodes, "episodes")
-    scores = np.zeros((episodes, env.num_arms))
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed if episode == 0 else None)
-        for _ in range(env.max_steps):
-            obs, reward, terminated, truncated, _ = env.step(policy(obs))
-            scores[episode] += reward
-            if (terminated | truncated).all():
-                break
+    scores = np.zeros((_check_positive_int(episodes, "episodes"), env.num_arms))
+    for episode, row in enumerate(scores):
+        for step in rollout(env, policy, seed=seed if episode == 0 else None):
+            row += step.rewards
     return scores
-
-
-def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 5) -> dict:
-    """Time `steps` environment steps, and bare PyBullet stepping of the same bodies, in one run.
-
-    The two are timed alternately, `repeats` times each; the times are the best runs (the least
-    disturbed by other work on the machine) and the ratio is the median of the repeats' ratios. The
-    bare run is what any torque-driven PyBullet simulation of these bodies must do: set the same
-    torques and call `stepSimulation`, 4 times per environment step, with no state reads and no
-    speed cap. The actions are held fixed, so the arms spin up to the speed cap and stay there:
-    the environment's most expensive case (the cap's joint-state write happens every physics step).
-    """
-    with ReacherEnv(num_arms, seed=0) as env:
-        actions = random_policy(env, seed=0)(None) * 0.5
-
-        def run_env() -> None:
-            env.reset()
-            for _ in range(steps):
-                env.step(actions)
-
-        torques = MAX_TORQUE * actions
-
-        def run_bare() -> None:
-            env.reset()
-            for _ in range(steps * PHYSICS_STEPS_PER_STEP):
-                env._write_torques(torques)
-                pb.stepSimulation(physicsClientId=env._client)
-
-        times = np.array([[_best_time(run, 1) for run in (run_env, run_bare)] for _ in range(repeats)])
-    env_seconds, bare_seconds = times.min(axis=0)
-    return {
-        "num_arms": num_arms,
-        "steps": steps,
-        "env_steps_per_second": steps / env_seconds,
-        "arm_steps_per_second": steps * num_arms / env_seconds,
-        "episode_seconds": env_seconds * MAX_STEPS / steps,
-        "bare_physics_steps_per_second": steps * PHYSICS_STEPS_PER_STEP / bare_seconds,
-        "env_over_bare": float(np.median(times[:, 0] / times[:, 1])),
-    }
-
-
-def _best_time(fn: Callable[[], None], repeats: int) -> float:
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 # ---------------------------------------------------------------------------
@@ -852,7 +875,8 @@ def _best_time(fn: Callable[[], None], repeats: int) -> float:
 class Batch(NamedTuple):
     """A minibatch of transitions, float32 tensors with the batch axis first.
 
-    obs (B, 33), actions (B, 4), rewards (B,), next_obs (B, 33), terminated (B,) in {0.0, 1.0}.
+    obs (B, 33), actions (B, 4), rewards (B,), next_obs (B, 33), terminated (B,) in {0.0, 1.0},
+    discounts (B,): what the value of next_obs is worth at obs (gamma ** n for an n-step return).
     """
 
     obs: torch.Tensor
@@ -860,6 +884,7 @@ class Batch(NamedTuple):
     rewards: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
+    discounts: torch.Tensor
 
 
 class ReplayBuffer:
@@ -880,6 +905,7 @@ class ReplayBuffer:
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.next_obs = np.zeros((capacity, obs_size), dtype=np.float32)
         self.terminated = np.zeros(capacity, dtype=np.float32)
+        self.discounts = np.zeros(capacity, dtype=np.float32)
         self._next = 0  # where the next transition goes
         self._size = 0
         self._rng = np.random.default_rng(seed)
@@ -887,9 +913,9 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self._size
 
-    def add(self, obs, actions, rewards, next_obs, terminated) -> None:
+    def add(self, obs, actions, rewards, next_obs, terminated, discounts) -> None:
         """Store one transition per arm: obs (n, 33), actions (n, 4), rewards (n,), next_obs (n, 33),
-        terminated (n,).
+        terminated (n,), discounts (n,) (gamma for a one-step transition; see `NStepReturns`).
 
         Only `terminated` stops bootstrapping. An episode cut by the time limit is truncated, not
         terminated: store `terminated=False` there, or the critic learns that the world ends.
@@ -897,10 +923,14 @@ class ReplayBuffer:
         obs, next_obs = np.asarray(obs, dtype=np.float32), np.asarray(next_obs, dtype=np.float32)
         arms = obs.shape[0] if obs.ndim == 2 else -1
         expected = {"obs": (arms, self.obs.shape[1]), "actions": (arms, self.actions.shape[1]),
-                    "rewards": (arms,), "next_obs": (arms, self.obs.shape[1]), "terminated": (arms,)}
+                    "rewards": (arms,), "next_obs": (arms, self.obs.shape[1]), "terminated": (arms,),
+                    "discounts": (arms,)}
         given = {"obs": obs, "actions": np.asarray(actions, dtype=np.float32),
                  "rewards": np.asarray(rewards, dtype=np.float32), "next_obs": next_obs,
-                 "terminated": np.asarray(terminated, dtype=np.float32)}
+                 "terminated": np.asarray(terminated, dtype=np.float32),
+                 "discounts": np.asarray(discounts, dtype=np.float32)}
+        if given["discounts"].ndim == 0:  # one discount for every arm
+            given["discounts"] = np.full(max(arms, 0), given["discounts"])
         for name, array in given.items():
             if arms < 1 or array.shape != expected[name]:
                 raise ValueError(f"{name} must have shape {expected[name]} (one row per arm), got {array.shape}")
@@ -917,8 +947,40 @@ class ReplayBuffer:
         if batch_size > self._size:
             raise ValueError(f"cannot sample {batch_size} transitions: the buffer holds {self._size}")
         index = self._rng.integers(0, self._size, batch_size)
-        return Batch(*(torch.from_numpy(array[index]) for array in
-                       (self.obs, self.actions, self.rewards, self.next_obs, self.terminated)))
+        return Batch(*(torch.from_numpy(getattr(self, name)[index]) for name in Batch._fields))
+
+
+class NStepReturns:
+    """Turns each arm's steps into n-step transitions for the replay buffer: the one place that
+    knows what an n-step return is.
+
+    push(obs, actions, rewards, next_obs, terminated), once per step for all arms, returns None
+    for the first n - 1 steps of an episode and from then on the transition that began n steps
+    ago: (s_t, a_t, R, s_(t+n), terminated, discount) with R = r_t + gamma r_(t+1) + ... +
+    gamma^(n-1) r_(t+n-1) and discount gamma^n, the weight of the value of s_(t+n) at s_t. Nothing
+    counts after an arm's terminal step, and `terminated` says whether there was one. The last
+    n - 1 steps of an episode are not returned: call `reset` when an episode starts.
+    """
+
+    def __init__(self, n: int, gamma: float) -> None:
+        self.n = _check_positive_int(n, "n")
+        self.gamma = _check_number(gamma, "gamma", "in [0, 1]", lambda v: 0 <= v <= 1)
+        self._recent: collections.deque = collections.deque(maxlen=self.n)
+
+    def reset(self) -> None:
+        """Forget the episode so far: windows do not reach across episodes."""
+        self._recent.clear()
+
+    def push(self, obs, actions, rewards, next_obs, terminated) -> tuple | None:
+        self._recent.append((obs, actions, np.asarray(rewards, dtype=np.float64), np.asarray(terminated, dtype=bool)))
+        if len(self._recent) < self.n:
+            return None
+        first_obs, first_actions, first_rewards, first_done = self._recent[0]
+        returns, alive = np.zeros_like(first_rewards), np.ones_like(first_done)
+        for k, (_, _, reward, done) in enumerate(self._recent):
+            returns += alive * self.gamma**k * reward
+            alive &= ~done
+        return first_obs, first_actions, returns, next_obs, ~alive, self.gamma**self.n
 
 
 def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
@@ -943,7 +1005,7 @@ def check_replay_buffer(buffer_class: type) -> None:
     """Check a learner's ring buffer class against `ReplayBuffer`'s behaviour.
 
     `buffer_class(capacity, obs_size, action_size, seed)` must offer `add(obs, actions, rewards,
-    next_obs, terminated)` for a batch of arms, `sample(batch_size)` returning a Batch of float32
+    next_obs, terminated, discounts)` for a batch of arms, `sample(batch_size)` returning a Batch of float32
     tensors, and `len()`. Raises AssertionError saying what is wrong.
     """
     def filled(capacity: int, count: int, seed: int = 0):
@@ -951,7 +1013,7 @@ def check_replay_buffer(buffer_class: type) -> None:
         for start in range(0, count, 20):
             ids = np.arange(start, start + 20, dtype=np.float32)
             buffer.add(np.repeat(ids[:, None], 3, 1), np.repeat(ids[:, None], 2, 1), ids,
-                       np.repeat(ids[:, None], 3, 1) + 0.5, np.zeros(20))
+                       np.repeat(ids[:, None], 3, 1) + 0.5, np.zeros(20), np.full(20, 0.99))
         return buffer
 
     def counts() -> str | None:
@@ -977,7 +1039,7 @@ def check_replay_buffer(buffer_class: type) -> None:
     def batch_shape() -> str | None:
         batch = filled(100, 100).sample(32)
         for name, shape in (("obs", (32, 3)), ("actions", (32, 2)), ("rewards", (32,)),
-                            ("next_obs", (32, 3)), ("terminated", (32,))):
+                            ("next_obs", (32, 3)), ("terminated", (32,)), ("discounts", (32,))):
             value = getattr(batch, name, None)
             if not isinstance(value, torch.Tensor):
                 return f"sample(32).{name} should be a torch tensor, got {type(value).__name__}"
@@ -1010,6 +1072,18 @@ def check_replay_buffer(buffer_class: type) -> None:
 # ---------------------------------------------------------------------------
 
 
+OU_THETA = 0.15  # the OU process's pull back to its mean, per step (the DDPG paper's)
+NOISE_SIGMA = 0.2  # the scale of the noise's Gaussian draws (the DDPG paper's)
+
+
+def _check_theta(value, name: str) -> float:
+    return _check_number(value, name, "in (0, 1]", lambda v: 0 < v <= 1)
+
+
+def _check_sigma(value, name: str) -> float:
+    return _check_number(value, name, ">= 0", lambda v: 0 <= v < math.inf)
+
+
 class OUNoise:
     """Ornstein-Uhlenbeck noise: x <- x + theta * (mu - x) + sigma * N(0, 1), per entry of `shape`.
 
@@ -1020,14 +1094,10 @@ class OUNoise:
     Its stationary spread is sigma / sqrt(1 - (1 - theta)**2), about 1.9 * sigma at theta 0.15.
     """
 
-    def __init__(self, shape: tuple[int, ...], mu: float = 0.0, theta: float = 0.15, sigma: float = 0.2,
+    def __init__(self, shape: tuple[int, ...], mu: float = 0.0, theta: float = OU_THETA, sigma: float = NOISE_SIGMA,
                  seed: int | None = None) -> None:
-        if not 0 < theta <= 1:
-            raise ValueError(f"theta must be in (0, 1], got {theta!r}")
-        if not sigma >= 0:
-            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
         self.shape = tuple(shape)
-        self.mu, self.theta, self.sigma = float(mu), float(theta), float(sigma)
+        self.mu, self.theta, self.sigma = float(mu), _check_theta(theta, "theta"), _check_sigma(sigma, "sigma")
         self._rng = np.random.default_rng(seed)
         self.reset()
 
@@ -1045,10 +1115,8 @@ class OUNoise:
 class GaussianNoise:
     """Independent Gaussian noise N(0, sigma^2) per entry of `shape`, every sample afresh."""
 
-    def __init__(self, shape: tuple[int, ...], sigma: float = 0.2, seed: int | None = None) -> None:
-        if not sigma >= 0:
-            raise ValueError(f"sigma must be >= 0, got {sigma!r}")
-        self.shape, self.sigma = tuple(shape), float(sigma)
+    def __init__(self, shape: tuple[int, ...], sigma: float = NOISE_SIGMA, seed: int | None = None) -> None:
+        self.shape, self.sigma = tuple(shape), _check_sigma(sigma, "sigma")
         self._rng = np.random.default_rng(seed)
 
     def reset(self) -> None:
@@ -1134,11 +1202,15 @@ def _obs_scale(obs_scale, obs_size: int) -> torch.Tensor:
     return scale
 
 
-def _check_hidden(hidden) -> tuple[int, ...]:
-    hidden = tuple(hidden)
-    if not hidden or not all(isinstance(h, (int, np.integer)) and h >= 1 for h in hidden):
-        raise ValueError(f"hidden must be a non-empty sequence of positive layer sizes, got {hidden!r}")
-    return hidden
+HIDDEN_SIZES = (128, 128)  # the default hidden layers of the actor and of the critic
+
+
+def _start_network(network: nn.Module, obs_size: int, hidden, obs_scale, seed: int | None
+                   ) -> tuple[tuple[int, ...], torch.Generator]:
+    """What the actor and the critic share: give `network` its input divisor (the `obs_scale`
+    buffer, saved with it); return the checked layer sizes and the generator its weights come from."""
+    network.register_buffer("obs_scale", _obs_scale(obs_scale, obs_size))
+    return _check_layer_sizes(hidden, "hidden"), _generator(seed)
 
 
 class Actor(nn.Module):
@@ -1148,12 +1220,10 @@ class Actor(nn.Module):
     layer starts uniform in +-3e-3, so the first actions are near 0 and the tanh is not saturated.
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (128, 128),
+    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = HIDDEN_SIZES,
                  batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
         super().__init__()
-        hidden = _check_hidden(hidden)
-        generator = _generator(seed)
-        self.register_buffer("obs_scale", _obs_scale(obs_scale, obs_size))
+        hidden, generator = _start_network(self, obs_size, hidden, obs_scale, seed)
         self.hidden = nn.ModuleList(_linear(i, o, None, generator) for i, o in zip((obs_size, *hidden), hidden))
         self.norms = nn.ModuleList(nn.BatchNorm1d(h) for h in hidden) if batch_norm else None
         self.out = _linear(hidden[-1], action_size, 3e-3, generator)
@@ -1175,12 +1245,10 @@ class Critic(nn.Module):
     (BatchNorm) -> ReLU, then [that, action] -> [Linear -> ReLU] per further hidden size -> Linear.
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = (128, 128),
+    def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = HIDDEN_SIZES,
                  batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
         super().__init__()
-        hidden = _check_hidden(hidden)
-        generator = _generator(seed)
-        self.register_buffer("obs_scale", _obs_scale(obs_scale, obs_size))
+        hidden, generator = _start_network(self, obs_size, hidden, obs_scale, seed)
         fan_ins = (obs_size, hidden[0] + action_size, *hidden[1:-1])
         self.hidden = nn.ModuleList(_linear(i, o, None, generator) for i, o in zip(fan_ins, hidden))
         self.norm = nn.BatchNorm1d(hidden[0]) if batch_norm else None
@@ -1197,18 +1265,21 @@ class Critic(nn.Module):
         return F.linear(x, self.out.weight, self.out.bias)
 
 
-def td_target(rewards: torch.Tensor, next_q: torch.Tensor, terminated: torch.Tensor, gamma: float) -> torch.Tensor:
-    """The critic's target y = r + gamma * (1 - terminated) * Q'(s', mu'(s')), every tensor (B,).
+def td_target(rewards: torch.Tensor, next_q: torch.Tensor, terminated: torch.Tensor, discounts) -> torch.Tensor:
+    """The critic's target y = r + discount * (1 - terminated) * Q'(s', mu'(s')), every tensor (B,).
 
-    A truncated (time-limited) transition has terminated = 0, so it still bootstraps.
+    For a one-step transition the discount is gamma; for an n-step one r is the n rewards'
+    discounted sum and the discount gamma ** n (see `NStepReturns`). A float discount serves every
+    transition alike. A truncated (time-limited) transition has terminated = 0: it still bootstraps.
     """
-    return rewards + gamma * (1.0 - terminated) * next_q
+    return rewards + discounts * (1.0 - terminated) * next_q
 
 
 def check_td_target(fn: Callable) -> None:
-    """Check a learner's `fn(rewards, next_q, terminated, gamma) -> target` against `td_target`.
-
-    Raises AssertionError saying what is wrong.
+    """Check a learner's `fn(rewards, next_q, terminated, gamma) -> target`, the one-step TD target
+    y = r + gamma * (1 - terminated) * next_q, against that formula written out here (not against
+    `td_target`, so that an edit of the library cannot change the answer). Raises AssertionError
+    saying what is wrong.
     """
     r, q = torch.tensor([1.0, 0.5, 0.0, 2.0]), torch.tensor([10.0, -4.0, 3.0, 1.0])
 
@@ -1216,7 +1287,7 @@ def check_td_target(fn: Callable) -> None:
         def check() -> str | None:
             done = torch.tensor(terminated)
             got = torch.as_tensor(fn(r.clone(), q.clone(), done.clone(), gamma), dtype=torch.float32)
-            want = td_target(r, q, done, gamma)
+            want = r + gamma * (1 - done) * q
             if tuple(got.shape) != (4,):
                 return f"the target should have shape (4,) like the rewards, got {tuple(got.shape)}"
             if torch.allclose(got, want):
@@ -1248,9 +1319,7 @@ def soft_update(local: nn.Module, target: nn.Module, tau: float) -> None:
     Floating-point buffers (batch-norm running statistics) are averaged the same way; the target
     follows the local network with a lag of about 1 / tau updates.
     """
-    if not 0.0 <= tau <= 1.0:
-        raise ValueError(f"tau must be in [0, 1], got {tau!r}")
-    _polyak(_paired_tensors(local, target), tau)
+    _polyak(_TensorPairs.of([(local, target)]), _check_number(tau, "tau", "in [0, 1]", lambda v: 0 <= v <= 1))
 
 
 def hard_update(local: nn.Module, target: nn.Module) -> None:
@@ -1258,23 +1327,31 @@ def hard_update(local: nn.Module, target: nn.Module) -> None:
     soft_update(local, target, 1.0)
 
 
-def _paired_tensors(local: nn.Module, target: nn.Module) -> tuple[list, list, list]:
-    """(target floats, local floats, [(target, local) integer buffers]) of two networks.
+class _TensorPairs(NamedTuple):
+    """The tensors of target networks, each with the local network's tensor it follows.
 
     Pairing walks the modules, which is slow next to the update itself: the agent pairs once.
     """
-    pairs = list(zip([*target.parameters(), *target.buffers()], [*local.parameters(), *local.buffers()]))
-    floats = [(t, l) for t, l in pairs if t.is_floating_point()]
-    return [t for t, _ in floats], [l for _, l in floats], [(t, l) for t, l in pairs if not t.is_floating_point()]
+
+    targets: list  # floating-point parameters and buffers of the targets
+    sources: list  # the local networks' tensors, in the same order
+    counters: list  # (target, local) integer buffers, such as batch norm's num_batches_tracked
+
+    @classmethod
+    def of(cls, networks: list[tuple[nn.Module, nn.Module]]) -> "_TensorPairs":
+        """Pairs for every (local, target) in `networks`."""
+        pairs = [(t, l) for local, target in networks for t, l in
+                 zip([*target.parameters(), *target.buffers()], [*local.parameters(), *local.buffers()])]
+        floats = [(t, l) for t, l in pairs if t.is_floating_point()]
+        return cls([t for t, _ in floats], [l for _, l in floats], [(t, l) for t, l in pairs if not t.is_floating_point()])
 
 
-def _polyak(paired: tuple[list, list, list], tau: float) -> None:
-    targets, locals_, counters = paired
+def _polyak(pairs: _TensorPairs, tau: float) -> None:
     with torch.no_grad():
-        if targets:
-            torch._foreach_lerp_(targets, locals_, tau)  # t + tau * (l - t), for every tensor at once
-        for t, l in counters:
-            t.copy_(l)  # counters such as num_batches_tracked
+        if pairs.targets:
+            torch._foreach_lerp_(pairs.targets, pairs.sources, tau)  # t + tau * (l - t), every tensor at once
+        for t, l in pairs.counters:
+            t.copy_(l)
 
 
 def check_soft_update(fn: Callable) -> None:
@@ -1346,17 +1423,17 @@ class DDPGConfig:
     """Adam learning rate of the critic."""
     weight_decay: float = 0.0
     """L2 weight decay of the critic's optimiser (the DDPG paper used 1e-2)."""
-    actor_hidden: tuple[int, ...] = (128, 128)
+    actor_hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden layer sizes of the actor."""
-    critic_hidden: tuple[int, ...] = (128, 128)
+    critic_hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden layer sizes of the critic; the action joins after the first."""
     batch_norm: bool = False
     """Batch normalisation after the first layer of both networks (and every hidden layer of the actor)."""
     noise: str = "ou"
     """Exploration noise: 'ou' (Ornstein-Uhlenbeck) or 'gaussian'."""
-    noise_sigma: float = 0.2
+    noise_sigma: float = NOISE_SIGMA
     """Scale of the noise's Gaussian draws at the first episode."""
-    noise_theta: float = 0.15
+    noise_theta: float = OU_THETA
     """Pull of the OU process back toward 0, per step, in (0, 1]."""
     noise_decay: float = 0.97
     """Factor on noise_sigma per episode, in (0, 1]: sigma at episode e is noise_sigma * noise_decay**e."""
@@ -1388,41 +1465,40 @@ class DDPGConfig:
     """TD3's delayed policy updates: the actor and the targets learn once per this many critic updates."""
 
     def __post_init__(self) -> None:
-        def need(ok: bool, field: str, allowed: str) -> None:
-            if not ok:
-                raise ValueError(f"DDPGConfig.{field} must be {allowed}, got {getattr(self, field)!r}")
-
-        def positive_int(field: str) -> None:
-            _check_positive_int(getattr(self, field), f"DDPGConfig.{field}")
+        def check(field: str, expected: str, ok: Callable[[float], bool]) -> None:
+            _check_number(getattr(self, field), f"DDPGConfig.{field}", expected, ok)
 
         for field in ("buffer_size", "batch_size", "n_step", "learn_every", "learn_times", "policy_delay",
                       "learn_every_max"):
-            positive_int(field)
-        need(isinstance(self.warmup_steps, (int, np.integer)) and self.warmup_steps >= 0, "warmup_steps",
-             "an integer >= 0")
-        need(0.0 <= self.gamma <= 1.0, "gamma", "in [0, 1]")
-        need(0.0 < self.tau <= 1.0, "tau", "in (0, 1]")
-        for field in ("lr_actor", "lr_critic"):
-            need(getattr(self, field) > 0, field, "> 0")
-        need(self.weight_decay >= 0, "weight_decay", ">= 0")
+            _check_positive_int(getattr(self, field), f"DDPGConfig.{field}")
+        _check_positive_int(self.warmup_steps, "DDPGConfig.warmup_steps", minimum=0)
+        if self.learn_slowdown is not None:
+            _check_positive_int(self.learn_slowdown, "DDPGConfig.learn_slowdown (None or an integer)")
+        check("gamma", "in [0, 1]", lambda v: 0 <= v <= 1)
+        check("tau", "in (0, 1]", lambda v: 0 < v <= 1)
+        for field in ("lr_actor", "lr_critic", "target_noise_clip"):
+            check(field, "> 0", lambda v: 0 < v < math.inf)
+        for field in ("weight_decay", "noise_sigma_min", "target_noise"):
+            check(field, ">= 0", lambda v: 0 <= v < math.inf)
+        _check_sigma(self.noise_sigma, "DDPGConfig.noise_sigma")
+        _check_theta(self.noise_theta, "DDPGConfig.noise_theta")
+        check("noise_decay", "in (0, 1]", lambda v: 0 < v <= 1)
+        if self.grad_clip is not None:
+            check("grad_clip", "None or > 0", lambda v: 0 < v < math.inf)
         for field in ("actor_hidden", "critic_hidden"):
-            value = getattr(self, field)
-            need(isinstance(value, (tuple, list)) and len(value) > 0
-                 and all(isinstance(h, (int, np.integer)) and h >= 1 for h in value), field,
-                 "a non-empty tuple of positive layer sizes")
-            setattr(self, field, tuple(int(h) for h in value))
-        need(self.noise in ("ou", "gaussian"), "noise", "'ou' or 'gaussian'")
-        need(self.noise_sigma >= 0, "noise_sigma", ">= 0")
-        need(0.0 < self.noise_theta <= 1.0, "noise_theta", "in (0, 1]")
-        need(0.0 < self.noise_decay <= 1.0, "noise_decay", "in (0, 1]")
-        need(self.noise_sigma_min >= 0, "noise_sigma_min", ">= 0")
-        need(self.grad_clip is None or self.grad_clip > 0, "grad_clip", "None or > 0")
-        need(self.learn_slowdown is None or (isinstance(self.learn_slowdown, (int, np.integer))
-                                             and not isinstance(self.learn_slowdown, bool) and self.learn_slowdown >= 1),
-             "learn_slowdown", "None or a positive integer")
-        need(isinstance(self.twin_critics, bool), "twin_critics", "True or False")
-        need(self.target_noise >= 0, "target_noise", ">= 0")
-        need(self.target_noise_clip > 0, "target_noise_clip", "> 0")
+            setattr(self, field, _check_layer_sizes(getattr(self, field), f"DDPGConfig.{field}"))
+        _check_choice(self.noise, "DDPGConfig.noise", ("ou", "gaussian"))
+        _check_choice(self.twin_critics, "DDPGConfig.twin_critics", (False, True))
+
+    def noise_scale(self, episode: int) -> float:
+        """The noise's sigma in episode `episode` (counted from 0): decayed, down to its floor."""
+        return max(self.noise_sigma_min, self.noise_sigma * self.noise_decay**episode)
+
+    def learning_interval(self, episode: int) -> int:
+        """Environment steps between learning phases in episode `episode` (counted from 0)."""
+        if self.learn_slowdown is None:
+            return self.learn_every
+        return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2 ** (episode // self.learn_slowdown)))
 
 
 class DDPGAgent:
@@ -1431,69 +1507,66 @@ class DDPGAgent:
     `obs_scale` (for the Reacher, OBSERVATION_SCALE) divides the networks' inputs.
     act(obs (n, 33)) -> actions (n, 4) in [-1, 1], all arms in one forward pass;
     step(obs, actions, rewards, next_obs, terminated) stores the n transitions and learns on the
-    configured schedule; learn(batch) is one update of the critic, the actor and both targets.
+    configured schedule; learn(batch) is one update: the critic on `critic_loss`, the actor on
+    `actor_loss`, then the targets toward their networks (`update_targets`).
+
+    `critics` and `critic_targets` hold one critic, or two with `twin_critics` (TD3).
     """
+
+    #: The agent's random generators, each seeded from the agent's seed in this order (so that
+    #: adding a generator at the end leaves the others' draws as they were).
+    GENERATORS = ("actor", "critic", "buffer", "noise", "warmup", "second_critic", "target_smoothing")
 
     def __init__(self, obs_size: int, action_size: int, num_arms: int, config: DDPGConfig | None = None,
                  seed: int | None = None, obs_scale=None) -> None:
-        self.config = config = DDPGConfig() if config is None else config
+        self.config = c = DDPGConfig() if config is None else config
         self.obs_size, self.action_size, self.num_arms = obs_size, action_size, num_arms
-        # Every random draw comes from a generator of this agent's, each seeded from `seed`.
-        seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(7)]
-        nets = dict(batch_norm=config.batch_norm, obs_scale=obs_scale)
-        self.actor_local = Actor(obs_size, action_size, config.actor_hidden, seed=seeds[0], **nets)
-        self.actor_target = Actor(obs_size, action_size, config.actor_hidden, seed=seeds[0], **nets)
-        self.critic_local = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[1], **nets)
-        self.critic_target = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[1], **nets)
-        critics = [(self.critic_local, self.critic_target)]
-        if config.twin_critics:  # TD3: a second critic, initialised differently
-            self.critic_local_2 = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[5], **nets)
-            self.critic_target_2 = Critic(obs_size, action_size, config.critic_hidden, seed=seeds[5], **nets)
-            critics.append((self.critic_local_2, self.critic_target_2))
-        for local, target in [(self.actor_local, self.actor_target), *critics]:
+        seeds = dict(zip(self.GENERATORS, (int(s.generate_state(1)[0]) for s in
+                                           np.random.SeedSequence(seed).spawn(len(self.GENERATORS)))))
+        # the networks: a target starts as an exact copy of its network
+        nets = dict(batch_norm=c.batch_norm, obs_scale=obs_scale)
+        self.actor_local, self.actor_target = (Actor(obs_size, action_size, c.actor_hidden, seed=seeds["actor"], **nets)
+                                               for _ in range(2))
+        critic_seeds = [seeds["critic"], seeds["second_critic"]][:2 if c.twin_critics else 1]
+        self.critics, self.critic_targets = (
+            nn.ModuleList(Critic(obs_size, action_size, c.critic_hidden, seed=s, **nets) for s in critic_seeds)
+            for _ in range(2))
+        networks = [*zip(self.critics, self.critic_targets), (self.actor_local, self.actor_target)]
+        for local, target in networks:
             hard_update(local, target)
-        self._actor_params = list(self.actor_local.parameters())
-        self._critic_params = [p for local, _ in critics for p in local.parameters()]
+        self._target_pairs = _TensorPairs.of(networks)  # one soft update moves every target
         # fused: one kernel per step for all parameters instead of a loop over them
-        self.actor_optimizer = torch.optim.Adam(self._actor_params, lr=config.lr_actor, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self._critic_params, lr=config.lr_critic,
-                                                 weight_decay=config.weight_decay, fused=True)
-        # Every target with its local network, paired once: one soft update moves them all.
-        pairs = [_paired_tensors(local, target) for local, target in [*critics, (self.actor_local, self.actor_target)]]
-        self._targets = tuple([x for pair in pairs for x in pair[i]] for i in range(3))
-        self._target_rng = _generator(seeds[6])  # for target policy smoothing
-        self._last_actor_loss = 0.0
-        self.buffer = ReplayBuffer(config.buffer_size, obs_size, action_size, seed=seeds[2])
-        shape = (num_arms, action_size)
-        if config.noise == "ou":
-            self.noise = OUNoise(shape, theta=config.noise_theta, sigma=config.noise_sigma, seed=seeds[3])
-        else:
-            self.noise = GaussianNoise(shape, sigma=config.noise_sigma, seed=seeds[3])
-        self._warmup_rng = np.random.default_rng(seeds[4])
-        self._recent: collections.deque = collections.deque(maxlen=config.n_step)  # for n-step returns
+        self._actor_params, self._critic_params = list(self.actor_local.parameters()), list(self.critics.parameters())
+        self.actor_optimizer = torch.optim.Adam(self._actor_params, lr=c.lr_actor, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self._critic_params, lr=c.lr_critic, weight_decay=c.weight_decay,
+                                                 fused=True)
+        # experience, exploration and the generators they draw from
+        self.buffer = ReplayBuffer(c.buffer_size, obs_size, action_size, seed=seeds["buffer"])
+        self.n_step_returns = NStepReturns(c.n_step, c.gamma)
+        noise = OUNoise((num_arms, action_size), theta=c.noise_theta, sigma=c.noise_sigma, seed=seeds["noise"]) \
+            if c.noise == "ou" else GaussianNoise((num_arms, action_size), sigma=c.noise_sigma, seed=seeds["noise"])
+        self.noise = noise
+        self._warmup_rng = np.random.default_rng(seeds["warmup"])
+        self._smoothing_rng = _generator(seeds["target_smoothing"])  # TD3's noise on the target's actions
+        # counters and schedules
         self.steps = 0  # environment steps seen by `step`
         self.updates = 0  # learning updates done
         self.episodes = 0  # calls of `reset`
-        self.learn_every = self._learn_every(0)  # steps between learning phases, this episode
+        self.learning_interval = c.learning_interval(0)  # steps between learning phases, this episode
+        self.learn_seconds = 0.0  # time spent learning in `step`: a hook for timing
+        self._last_actor_loss = 0.0
 
     def reset(self) -> None:
-        """Start an episode: restart the noise process at its mean and set its decayed scale."""
-        c = self.config
-        self.noise.sigma = max(c.noise_sigma_min, c.noise_sigma * c.noise_decay ** self.episodes)
-        self.learn_every = self._learn_every(self.episodes)
+        """Start an episode: set this episode's noise scale and learning interval, restart the noise."""
+        self.noise.sigma = self.config.noise_scale(self.episodes)
+        self.learning_interval = self.config.learning_interval(self.episodes)
         self.noise.reset()
-        self._recent.clear()  # n-step windows do not reach across episodes
+        self.n_step_returns.reset()
         self.episodes += 1
 
-    def _learn_every(self, episode: int) -> int:
-        """Environment steps between learning phases in episode `episode` (counted from 0)."""
-        c = self.config
-        if c.learn_slowdown is None:
-            return c.learn_every
-        return max(c.learn_every, min(c.learn_every_max, c.learn_every * 2 ** (episode // c.learn_slowdown)))
-
     def act(self, obs, explore: bool = True) -> np.ndarray:
-        """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise."""
+        """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise (uniform
+        random actions during the first `warmup_steps`)."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_size:
             raise ValueError(f"obs must have shape (arms, {self.obs_size}), got {obs.shape}")
@@ -1512,124 +1585,139 @@ class DDPGAgent:
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
     def step(self, obs, actions, rewards, next_obs, terminated) -> dict[str, float] | None:
-        """Store one transition per arm; learn when the schedule says. Returns the last losses, if any.
-
-        With n_step = n the stored transition is (s_t, a_t, r_t + ... + gamma^(n-1) r_(t+n-1),
-        s_(t+n), terminated within the n steps), once n steps have been seen; the last n - 1 steps
-        of an episode are not stored.
-        """
+        """Store the arms' transitions (as n-step ones, `NStepReturns`); learn when the schedule
+        says. Returns the last update's losses, if there was one."""
         c = self.config
-        self._recent.append((obs, actions, np.asarray(rewards, dtype=np.float64), np.asarray(terminated, dtype=bool)))
-        if len(self._recent) == c.n_step:
-            first_obs, first_actions = self._recent[0][:2]
-            ret, alive = np.zeros_like(self._recent[0][2]), np.ones_like(self._recent[0][3])
-            for k, (_, _, reward, done) in enumerate(self._recent):
-                ret += alive * c.gamma**k * reward  # nothing counts after an arm's terminal step
-                alive &= ~done
-            self.buffer.add(first_obs, first_actions, ret, next_obs, ~alive)
+        transition = self.n_step_returns.push(obs, actions, rewards, next_obs, terminated)
+        if transition is not None:
+            self.buffer.add(*transition)
         self.steps += 1
-        if self.steps <= c.warmup_steps or len(self.buffer) < c.batch_size or self.steps % self.learn_every:
+        if self.steps <= c.warmup_steps or len(self.buffer) < c.batch_size or self.steps % self.learning_interval:
             return None
-        losses = None
+        start = time.perf_counter()
         for _ in range(c.learn_times):
             losses = self.learn(self.buffer.sample(c.batch_size))
+        self.learn_seconds += time.perf_counter() - start
         return losses
+
+    # -- one update, in its named parts ----------------------------------------------------------
+
+    def critic_loss(self, batch: Batch) -> torch.Tensor:
+        """Sum over the critics of the mean of (Q(s, a) - y)^2, y the TD target of the target networks.
+
+        y = r + discount * (1 - terminated) * min over critics of Q'(s', mu'(s')), without gradient.
+        Only a real terminal state stops bootstrapping; the time limit does not.
+        """
+        c = self.config
+        with torch.no_grad():
+            next_actions = self.actor_target(batch.next_obs)
+            if c.target_noise > 0:  # TD3: smooth the target over nearby actions
+                noise = torch.randn(next_actions.shape, generator=self._smoothing_rng) * c.target_noise
+                next_actions = (next_actions + noise.clamp(-c.target_noise_clip, c.target_noise_clip)).clamp(-1, 1)
+            # TD3: with two critics, the smaller estimate counters the critic's optimism
+            next_q = functools.reduce(torch.minimum, [target(batch.next_obs, next_actions).squeeze(1)
+                                                      for target in self.critic_targets])
+            target = td_target(batch.rewards, next_q, batch.terminated, batch.discounts)
+        losses = [F.mse_loss(critic(batch.obs, batch.actions).squeeze(1), target) for critic in self.critics]
+        return sum(losses[1:], losses[0])
+
+    def actor_loss(self, batch: Batch) -> torch.Tensor:
+        """-mean Q(s, mu(s)) of the first critic: descending it climbs the deterministic policy gradient."""
+        return -self.critics[0](batch.obs, self.actor_local(batch.obs)).mean()
+
+    def update_targets(self) -> None:
+        """Move every target network tau of the way toward its network (`soft_update`, all at once)."""
+        _polyak(self._target_pairs, self.config.tau)
 
     def learn(self, batch: Batch) -> dict[str, float]:
         """One DDPG update from a minibatch; returns {'critic_loss': ..., 'actor_loss': ...}.
 
-        critic: minimise (Q(s, a) - y)^2 with y = r + gamma^n * (1 - terminated) * Q'(s', mu'(s'))
-        actor:  maximise Q(s, mu(s)), the deterministic policy gradient
-        then soft-update both targets toward their local networks.
+        The critics step on `critic_loss`; every `policy_delay` updates (1: every update) the actor
+        steps on `actor_loss` and the targets follow (`update_targets`).
         """
         c = self.config
-        obs, actions, rewards, next_obs, terminated = batch
-        with torch.no_grad():
-            next_actions = self.actor_target(next_obs)
-            if c.target_noise > 0:  # TD3: smooth the target over nearby actions
-                noise = torch.randn(next_actions.shape, generator=self._target_rng) * c.target_noise
-                next_actions = (next_actions + noise.clamp(-c.target_noise_clip, c.target_noise_clip)).clamp(-1, 1)
-            next_q = self.critic_target(next_obs, next_actions).squeeze(1)
-            if c.twin_critics:  # TD3: the smaller of two estimates counters the critic's optimism
-                next_q = torch.minimum(next_q, self.critic_target_2(next_obs, next_actions).squeeze(1))
-            # Only a real terminal state stops bootstrapping; the time limit does not.
-            target = td_target(rewards, next_q, terminated, c.gamma**c.n_step)
-        q = self.critic_local(obs, actions).squeeze(1)
-        critic_loss = F.mse_loss(q, target)
-        if c.twin_critics:
-            critic_loss = critic_loss + F.mse_loss(self.critic_local_2(obs, actions).squeeze(1), target)
+        critic_loss = self.critic_loss(batch)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         if c.grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, c.grad_clip, foreach=True)
         self.critic_optimizer.step()
         self.updates += 1
-
         if self.updates % c.policy_delay == 0:
-            actor_loss = -self.critic_local(obs, self.actor_local(obs)).mean()
+            actor_loss = self.actor_loss(batch)
             # Gradients for the actor's parameters only: the critic is not being trained here.
-            actor_params = self._actor_params
-            for param, grad in zip(actor_params, torch.autograd.grad(actor_loss, actor_params)):
+            for param, grad in zip(self._actor_params, torch.autograd.grad(actor_loss, self._actor_params)):
                 param.grad = grad
             self.actor_optimizer.step()
-            _polyak(self._targets, c.tau)  # soft_update of every target, with the tensors paired once
+            self.update_targets()
             self._last_actor_loss = actor_loss.item()
         return {"critic_loss": critic_loss.item(), "actor_loss": self._last_actor_loss}
 
-    # -- checkpoints ---------------------------------------------------------------------------
+    # -- checkpoints: the agent's file format is written and read here alone ----------------------
 
-    _FORMAT = "reacher_lib.DDPGAgent/1"
+    FORMAT = "reacher_lib.DDPGAgent/2"  # 2: critics as lists
 
     def state_dict(self, optimizers: bool = True) -> dict:
         """Networks, optimisers (unless `optimizers=False`), noise and counters: all but the replay buffer."""
         state = {
-            "format": self._FORMAT,
+            "format": self.FORMAT,
             "dynamics": DYNAMICS_VERSION,
             "sizes": [self.obs_size, self.action_size, self.num_arms],
             "config": dataclasses.asdict(self.config),
             "actor_local": self.actor_local.state_dict(), "actor_target": self.actor_target.state_dict(),
-            "critic_local": self.critic_local.state_dict(), "critic_target": self.critic_target.state_dict(),
-            **({"critic_local_2": self.critic_local_2.state_dict(), "critic_target_2": self.critic_target_2.state_dict()}
-               if self.config.twin_critics else {}),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "critics": [m.state_dict() for m in self.critics],
+            "critic_targets": [m.state_dict() for m in self.critic_targets],
             "noise_state": torch.as_tensor(getattr(self.noise, "state", np.zeros(0))),
             "counters": [self.steps, self.updates, self.episodes],
         }
-        if not optimizers:  # half the size: enough to act, evaluate, or train on with fresh optimisers
-            del state["actor_optimizer"], state["critic_optimizer"]
+        if optimizers:  # without them half the size: enough to act, evaluate, or train on with fresh optimisers
+            state.update(actor_optimizer=self.actor_optimizer.state_dict(),
+                         critic_optimizer=self.critic_optimizer.state_dict())
         return state
 
     def load_state_dict(self, state: dict) -> None:
-        if not isinstance(state, dict) or state.get("format") != self._FORMAT:
-            raise ValueError("not a reacher_lib DDPGAgent checkpoint")
-        if state.get("dynamics", 0) != DYNAMICS_VERSION:
-            raise ValueError(f"the checkpoint was trained on the Reacher's dynamics version {state.get('dynamics', 0)};"
-                             f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm): retrain"
-                             " it with `python reacher_lib.py train`")
-        sizes = [self.obs_size, self.action_size, self.num_arms]
-        if list(state["sizes"]) != sizes:
-            raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
-                             f" this agent has {tuple(sizes)}")
+        """Load what `state_dict` gave (or a training run's checkpoint, which holds it)."""
+        self._check_state(state)
         try:
-            names = ["actor_local", "actor_target", "critic_local", "critic_target"]
-            if self.config.twin_critics:
-                names += ["critic_local_2", "critic_target_2"]
-            for name in names:
-                if name not in state:
-                    raise ValueError(f"the checkpoint has no {name}: was it saved with another DDPGConfig?")
-                getattr(self, name).load_state_dict(state[name])
+            self.actor_local.load_state_dict(state["actor_local"])
+            self.actor_target.load_state_dict(state["actor_target"])
+            for modules, key in ((self.critics, "critics"), (self.critic_targets, "critic_targets")):
+                for module, saved in zip(modules, state[key], strict=True):
+                    module.load_state_dict(saved)
         except RuntimeError as exc:  # torch names the tensors whose shapes differ
-            first = str(exc).splitlines()
+            lines = str(exc).splitlines()
             raise ValueError("the checkpoint's network shapes do not match this agent's: "
-                             + " ".join(line.strip() for line in first[1:3])) from None
+                             + " ".join(line.strip() for line in lines[1:3])) from None
         if "actor_optimizer" in state:
             self.actor_optimizer.load_state_dict(state["actor_optimizer"])
             self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         if hasattr(self.noise, "state") and state["noise_state"].shape == self.noise.state.shape:
             self.noise.state = state["noise_state"].numpy().copy()
         self.steps, self.updates, self.episodes = (int(v) for v in state["counters"])
-        self.learn_every = self._learn_every(max(0, self.episodes - 1))
+        self.learning_interval = self.config.learning_interval(max(0, self.episodes - 1))
+
+    @classmethod
+    def _check_format(cls, state: dict) -> None:
+        """A ValueError unless `state` is an agent's state of this format and dynamics."""
+        if not isinstance(state, dict) or state.get("format") != cls.FORMAT:
+            older = isinstance(state, dict) and str(state.get("format", "")).startswith("reacher_lib.")
+            raise ValueError("the checkpoint was written by an older reacher_lib: retrain it with"
+                             " `python reacher_lib.py train`" if older else "not a reacher_lib DDPGAgent checkpoint")
+        if state.get("dynamics", 0) != DYNAMICS_VERSION:
+            raise ValueError(f"the checkpoint was trained on the Reacher's dynamics version {state.get('dynamics', 0)};"
+                             f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm): retrain"
+                             " it with `python reacher_lib.py train`")
+
+    def _check_state(self, state: dict) -> None:
+        """A ValueError saying why `state` cannot be loaded into this agent, if it cannot."""
+        self._check_format(state)
+        sizes = [self.obs_size, self.action_size, self.num_arms]
+        if list(state["sizes"]) != sizes:
+            raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
+                             f" this agent has {tuple(sizes)}")
+        if len(state["critics"]) != len(self.critics):
+            raise ValueError(f"the checkpoint has {len(state['critics'])} critic(s), this agent"
+                             f" {len(self.critics)}: was it saved with another DDPGConfig (twin_critics)?")
 
     def save(self, path: str | os.PathLike, optimizers: bool = True) -> None:
         """Write a checkpoint atomically: to a temporary file first, then renamed over `path`."""
@@ -1637,7 +1725,11 @@ class DDPGAgent:
 
     def load(self, path: str | os.PathLike) -> None:
         """Load a checkpoint written by `save` or by `train` (tensors only: loading cannot run code)."""
-        self.load_state_dict(_agent_state(_load_checkpoint(path), path))
+        state = _load_checkpoint(path)
+        try:
+            self.load_state_dict(state)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
 
     @classmethod
     def for_env(cls, env: ReacherEnv, config: DDPGConfig | None = None, seed: int | None = None) -> "DDPGAgent":
@@ -1648,22 +1740,18 @@ class DDPGAgent:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, seed: int | None = None) -> "DDPGAgent":
         """A new agent with the sizes and config stored in the checkpoint at `path`, loaded from it."""
-        state = _agent_state(_load_checkpoint(path), path)
-        obs_size, action_size, num_arms = state["sizes"]
-        agent = cls(obs_size, action_size, num_arms, DDPGConfig(**state["config"]), seed=seed)
-        agent.load_state_dict(state)
+        state = _load_checkpoint(path)
+        try:
+            cls._check_format(state)
+            agent = cls(*state["sizes"], DDPGConfig(**state["config"]), seed=seed)
+            agent.load_state_dict(state)
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
         return agent
 
 
-def _agent_state(state: dict, path) -> dict:
-    """The agent's part of a checkpoint: the whole of an agent's, the "agent" entry of a training run's."""
-    state = state.get("agent", state)
-    if not isinstance(state, dict) or state.get("format") != DDPGAgent._FORMAT:
-        raise ValueError(f"{path} is not a reacher_lib DDPGAgent checkpoint")
-    return state
-
-
 def _atomic_torch_save(obj, path: str | os.PathLike) -> None:
+    """torch.save `obj` to `path` so that a crash leaves either the old file or the new one, whole."""
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
@@ -1674,13 +1762,14 @@ def _atomic_torch_save(obj, path: str | os.PathLike) -> None:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes files private; a checkpoint is an ordinary file
-        os.replace(tmp, path)  # a crash before this line leaves the old file whole
+        os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
         raise
 
 
 def _load_checkpoint(path: str | os.PathLike) -> dict:
+    """The dict in a reacher_lib checkpoint file, read as tensors and plain data only."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
@@ -1761,6 +1850,8 @@ class TrainingHistory:
     """The part of wall_seconds spent in the environment's `step` (over every run when resumed)."""
     window: int = SOLVE_WINDOW
     """The number of episodes the solve criterion averages."""
+    peak_memory_mib: float | None = None
+    """The training process's peak resident memory, MiB (None where the OS does not say)."""
 
     def write_csv(self, path: str | os.PathLike) -> None:
         """One row per episode: its number, score, window mean and every arm's score."""
@@ -1777,12 +1868,19 @@ class TrainingHistory:
             "wall_seconds": round(self.wall_seconds, 1), "env_steps": self.env_steps, "updates": self.updates,
             "interrupted": self.interrupted, "physics_seconds": round(self.physics_seconds, 1),
             "physics_share": round(self.physics_seconds / max(self.wall_seconds, 1e-9), 3),
+            "window": self.window, "peak_memory_mib": self.peak_memory_mib,
         }
 
+    def write_summary(self, path: str | os.PathLike, **about) -> None:
+        """`summary()` and what else is given (`about`: the seed, the command, ...) as a JSON file."""
+        with open(path, "w") as f:
+            json.dump({**self.summary(), **about}, f, indent=2)
 
-def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, threshold: float = SOLVE_THRESHOLD,
-          window: int = SOLVE_WINDOW, stop_when_solved: bool = True, checkpoint: str | os.PathLike | None = None,
-          checkpoint_every: int = 10, resume: bool = False, progress: bool = True) -> TrainingHistory:
+
+def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
+          threshold: float = SOLVE_THRESHOLD, window: int = SOLVE_WINDOW, stop_when_solved: bool = True,
+          checkpoint: str | os.PathLike | None = None, checkpoint_every: int = 10, resume: bool = False,
+          progress: bool = True) -> TrainingHistory:
     """Train `agent` on `env` for up to `max_episodes` episodes; stop when solved unless told to go on.
 
     Every step, all arms act in one forward pass and their transitions go to the one shared
@@ -1796,57 +1894,42 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
     if (env.num_arms, env.observation_size, env.action_size) != (agent.num_arms, agent.obs_size, agent.action_size):
         raise ValueError(f"the agent is for {agent.num_arms} arms of ({agent.obs_size} obs, {agent.action_size}"
                          f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
-    tracker, arm_rows, past_seconds, env_steps = ScoreTracker(threshold, window), [], 0.0, 0
-    physics = [0.0]  # seconds in env.step
+    tracker, arm_rows, before = ScoreTracker(threshold, window), [], {"wall_seconds": 0.0, "physics_seconds": 0.0,
+                                                                       "env_steps": 0}
     if resume:
         if checkpoint is None:
             raise ValueError("resume=True needs the checkpoint to resume from")
-        state = _load_checkpoint(checkpoint)
-        if "agent" not in state:
-            raise ValueError(f"{checkpoint} holds an agent, not a training run: nothing to resume")
-        agent.load_state_dict(state["agent"])
-        for row in state["arm_scores"].numpy():
+        agent_state, before = _read_training_checkpoint(checkpoint)
+        agent.load_state_dict(agent_state)
+        for row in before.pop("arm_scores"):
             tracker.add(row)
             arm_rows.append(row)
-        past_seconds, env_steps = float(state["wall_seconds"]), int(state["env_steps"])
-        physics[0] = float(state.get("physics_seconds", 0.0))
-
-    start = time.perf_counter()
+    start, physics_start, env_steps = time.perf_counter(), env.step_seconds, before["env_steps"]
 
     def history(interrupted: bool = False) -> TrainingHistory:
-        scores = np.array(arm_rows).reshape(len(arm_rows), env.num_arms)
-        return TrainingHistory(scores, np.array(tracker.episode_scores), np.array(tracker.window_means),
-                               tracker.solved_at, past_seconds + time.perf_counter() - start, env_steps,
-                               agent.updates, interrupted, physics[0], tracker.window)
+        return TrainingHistory(np.array(arm_rows).reshape(len(arm_rows), env.num_arms),
+                               np.array(tracker.episode_scores), np.array(tracker.window_means), tracker.solved_at,
+                               before["wall_seconds"] + time.perf_counter() - start, env_steps, agent.updates,
+                               interrupted, before["physics_seconds"] + env.step_seconds - physics_start,
+                               tracker.window, _peak_memory_mib())
 
     def save() -> None:
         if checkpoint is not None:
-            run = history()
-            _atomic_torch_save({"format": "reacher_lib.training/1", "agent": agent.state_dict(),
-                                "arm_scores": torch.as_tensor(run.arm_scores), "wall_seconds": run.wall_seconds,
-                                "env_steps": run.env_steps, "physics_seconds": run.physics_seconds}, checkpoint)
+            _write_training_checkpoint(checkpoint, agent, history())
 
     bar = tqdm(total=max_episodes, initial=tracker.episodes, disable=not progress, unit="episode")
     try:
         while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
-            obs, _ = env.reset()
             agent.reset()
             arm_scores = np.zeros(env.num_arms)
-            for _ in range(env.max_steps):
-                actions = agent.act(obs)
-                physics_start = time.perf_counter()
-                next_obs, reward, terminated, truncated, _ = env.step(actions)
-                physics[0] += time.perf_counter() - physics_start
-                losses = agent.step(obs, actions, reward, next_obs, terminated)
+            for step in rollout(env, agent.act):
+                losses = agent.step(*step[:5])
                 if losses is not None and not all(math.isfinite(v) for v in losses.values()):
                     kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
                     raise RuntimeError(f"a loss became {losses} in episode {tracker.episodes + 1}: training"
                                        f" diverged (try smaller learning rates){kept}")
-                obs = next_obs  # advance the observation
-                arm_scores += reward
+                arm_scores += step.rewards
                 env_steps += 1
-                if (terminated | truncated).all():
-                    break
             arm_rows.append(arm_scores)
             score = tracker.add(arm_scores)
             bar.update(1)
@@ -1863,127 +1946,34 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = 300, *, thresho
     return history()
 
 
-# -- where the time goes -------------------------------------------------------------------------
+# -- a training run's checkpoint: the agent's, with the run's scores and totals --------------------
 
 
-def _timed_steps(env: ReacherEnv, agent: DDPGAgent, steps: int) -> dict[str, float]:
-    """Seconds spent in physics (env.step), acting, storing and learning over `steps` steps of the
-    training loop, resetting the episode when it ends."""
-    seconds = dict.fromkeys(("physics", "act", "store", "learn"), 0.0)
-    learn = agent.learn
+def _write_training_checkpoint(path: str | os.PathLike, agent: DDPGAgent, history: TrainingHistory) -> None:
+    """The agent's checkpoint (so that `DDPGAgent.load` reads it) plus a "training" entry."""
+    _atomic_torch_save({**agent.state_dict(), "training": {
+        "arm_scores": torch.as_tensor(history.arm_scores), "wall_seconds": history.wall_seconds,
+        "physics_seconds": history.physics_seconds, "env_steps": history.env_steps}}, path)
 
-    def timed_learn(batch: Batch) -> dict[str, float]:
-        start = time.perf_counter()
-        losses = learn(batch)
-        seconds["learn"] += time.perf_counter() - start
-        return losses
 
-    agent.learn = timed_learn  # this agent only, for the measurement
+def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
+    """(the agent's state, the run's totals with its arm scores as an array) of a training checkpoint."""
+    state = _load_checkpoint(path)
+    if "training" not in state:
+        raise ValueError(f"{path} holds an agent, not a training run: nothing to resume")
+    run = dict(state["training"])
+    run["arm_scores"] = run["arm_scores"].numpy()
+    return state, run
+
+
+def _peak_memory_mib() -> float | None:
+    """This process's peak resident memory so far, in MiB (None where the OS does not say)."""
     try:
-        obs = None
-        for _ in range(steps):
-            if obs is None:
-                obs, _ = env.reset()
-                agent.reset()
-            t0 = time.perf_counter()
-            actions = agent.act(obs)
-            t1 = time.perf_counter()
-            next_obs, reward, terminated, truncated, _ = env.step(actions)
-            t2 = time.perf_counter()
-            agent.step(obs, actions, reward, next_obs, terminated)
-            t3 = time.perf_counter()
-            seconds["act"] += t1 - t0
-            seconds["physics"] += t2 - t1
-            seconds["store"] += t3 - t2  # learning included; taken out below
-            obs = None if (terminated | truncated).all() else next_obs
-    finally:
-        del agent.learn
-    seconds["store"] -= seconds["learn"]
-    return seconds
-
-
-def benchmark_learner(config: DDPGConfig | None = None, updates: int = 300, repeats: int = 3) -> dict:
-    """Learning updates per second and the time of one `act` for 20 arms, at `config` (the default)."""
-    config = DDPGConfig() if config is None else config
-    rng = np.random.default_rng(0)
-    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 20, config, seed=0,
-                      obs_scale=OBSERVATION_SCALE)
-    agent.steps = config.warmup_steps  # past the warm-up: act uses the actor
-    for _ in range(max(1, config.batch_size // 20 + 1)):
-        agent.buffer.add(rng.normal(size=(20, 33)), rng.uniform(-1, 1, (20, 4)), rng.uniform(0, 0.04, 20),
-                         rng.normal(size=(20, 33)), np.zeros(20, dtype=bool))
-    batches = [agent.buffer.sample(config.batch_size) for _ in range(updates)]
-    update_seconds = _best_time(lambda: [agent.learn(b) for b in batches], repeats) / updates
-    obs = rng.normal(size=(20, 33)).astype(np.float32)
-    act_seconds = _best_time(lambda: [agent.act(obs) for _ in range(1000)], repeats) / 1000
-    sample_seconds = _best_time(lambda: [agent.buffer.sample(config.batch_size) for _ in range(1000)], repeats) / 1000
-    return {"updates_per_second": 1 / update_seconds, "update_ms": 1e3 * update_seconds,
-            "sample_ms": 1e3 * sample_seconds, "act_ms": 1e3 * act_seconds, "torch_threads": torch.get_num_threads()}
-
-
-def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_steps: int = MAX_STEPS) -> dict:
-    """The training loop's time split into physics, acting, storing and learning, for the warm-up,
-    the first learning episode (the most updates) and a late one (the fewest, once learn_slowdown
-    has slowed learning to its floor); and what 100 episodes (the fewest that can solve) cost."""
-    config = DDPGConfig() if config is None else config
-
-    def split(seconds: dict[str, float], updates: int) -> dict:
-        total = sum(seconds.values())
-        return {"episode_seconds": total, **{f"{k}_seconds": v for k, v in seconds.items()},
-                "physics_share": seconds["physics"] / total if total else 0.0, "updates": updates}
-
-    with ReacherEnv(20, seed=seed, max_steps=max_steps) as env:
-        agent = DDPGAgent.for_env(env, config, seed=seed)
-        warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
-        warmup = split(_timed_steps(env, agent, warmup_episodes * env.max_steps), 0)
-        before = agent.updates
-        early = split(_timed_steps(env, agent, env.max_steps), agent.updates - before)
-        agent.episodes = slowest = max(range(100), key=lambda e: (agent._learn_every(e), -e))
-        before = agent.updates
-        late = split(_timed_steps(env, agent, env.max_steps), agent.updates - before)
-    # 100 episodes: the warm-up, then per episode the late one's cost without learning, plus its updates
-    per_update = early["learn_seconds"] / max(early["updates"], 1)
-    base = late["episode_seconds"] - late["learn_seconds"]
-    updates = [env.max_steps // agent._learn_every(e) * config.learn_times for e in range(warmup_episodes, 100)]
-    seconds = warmup["episode_seconds"] * warmup_episodes + base * len(updates) + per_update * sum(updates)
-    physics = warmup["physics_seconds"] * warmup_episodes + late["physics_seconds"] * len(updates)
-    scale = MAX_STEPS / max_steps
-    return {"warmup": warmup, "early": early, "late": late, "late_episode": slowest + 1,
-            "updates_for_100_episodes": sum(updates), "minutes_for_100_episodes": scale * seconds / 60,
-            "physics_share_for_100_episodes": physics / seconds}
-
-
-def benchmark_scaling(arm_counts: tuple[int, ...] = (1, 5, 20, 50, 100), steps: int = 200) -> list[dict]:
-    """The cost of a 1000-step episode for each number of arms: the environment, and the learner
-    (acting, storing and the 1000 updates), measured over `steps` steps and scaled up."""
-    rows = []
-    for n in arm_counts:
-        with ReacherEnv(n, seed=0) as env:
-            agent = DDPGAgent.for_env(env, DDPGConfig(warmup_steps=0, learn_slowdown=None), seed=0)
-            _timed_steps(env, agent, math.ceil(2 * agent.config.batch_size / n) + agent.config.n_step)  # to learn from
-            seconds = _timed_steps(env, agent, steps)
-        scale = MAX_STEPS / steps
-        rows.append({"num_arms": n, "env_episode_seconds": scale * seconds["physics"],
-                     "learner_episode_seconds": scale * (seconds["act"] + seconds["store"] + seconds["learn"]),
-                     "arm_steps_per_second": steps * n / seconds["physics"]})
-    return rows
-
-
-def plot_scaling(rows: list[dict], ax=None):
-    """Seconds per 1000-step episode against the number of arms, environment and learner apart."""
-    if ax is None:
-        _, ax = plt.subplots(figsize=(6, 3.6))
-    arms = [r["num_arms"] for r in rows]
-    ax.plot(arms, [r["env_episode_seconds"] for r in rows], "o-", label="environment (physics and reads)")
-    ax.plot(arms, [r["learner_episode_seconds"] for r in rows], "s-", label="learner (act, store, 1000 updates)")
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xticks(arms, [str(a) for a in arms])
-    ax.set_xlabel("arms")
-    ax.set_ylabel("seconds per episode")
-    ax.legend()
-    ax.grid(alpha=0.3, which="both")
-    return ax
+        import resource
+    except ImportError:  # Windows
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)
 
 
 # ---------------------------------------------------------------------------
@@ -2016,17 +2006,19 @@ def record_episode(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], 
                    steps: int | None = None, every: int = 5, width: int = 480, height: int = 360) -> dict:
     """Run one episode (or its first `steps`); return rendered frames (one each `every` steps)
     and, per step, hand and goal positions relative to their shoulders, each (steps, num_arms, 3)."""
-    steps = env.max_steps if steps is None else steps
-    obs, _ = env.reset(seed=seed)
+    every = _check_positive_int(every, "every")
     frames, hands, goals, scores = [], [], [], np.zeros(env.num_arms)
-    L = OBSERVATION_LAYOUT
-    for step in range(steps):
-        if step % every == 0:
+
+    def watched(obs: np.ndarray) -> np.ndarray:  # a picture of what the policy sees, every `every` steps
+        if len(hands) % every == 0:
             frames.append(env.render(width, height))
-        obs, reward, *_ = env.step(policy(obs))
-        scores += reward
-        hands.append(obs[:, L["hand_position"]])
-        goals.append(obs[:, L["goal_position"]])
+        return policy(obs)
+
+    L = OBSERVATION_LAYOUT
+    for step in rollout(env, watched, seed=seed, steps=steps):
+        scores += step.rewards
+        hands.append(step.next_obs[:, L["hand_position"]])
+        goals.append(step.next_obs[:, L["goal_position"]])
     return {"frames": frames, "hand": np.array(hands), "goal": np.array(goals), "scores": scores}
 
 
@@ -2157,9 +2149,7 @@ class UnityEnvironment:
         if unknown:
             raise ValueError(f"unsupported reset parameters {unknown}: only 'goal_speed' is reproduced")
         if "goal_speed" in config:
-            if not float(config["goal_speed"]) >= 0:
-                raise ValueError(f"goal_speed must be >= 0, got {config['goal_speed']!r}")
-            self._env.goal_speed = float(config["goal_speed"])
+            self._env.goal_speed = config["goal_speed"]  # ReacherEnv checks it
         obs, _ = self._env.reset()
         self._ended = False
         self._previous[:] = 0.0
@@ -2208,6 +2198,9 @@ class UnityEnvironment:
                 f"{self.brains[BRAIN_NAME]}")
 
 
+GYMNASIUM_RENDER_MODES = (None, "rgb_array")  # Gymnasium's wrappers draw pictures; PyBullet's window is ReacherEnv's
+
+
 class ReacherVectorEnv(gymnasium.vector.VectorEnv):
     """The arms as a Gymnasium vector environment: one sub-environment per arm, stepped together.
 
@@ -2222,8 +2215,7 @@ class ReacherVectorEnv(gymnasium.vector.VectorEnv):
 
     def __init__(self, num_envs: int = 20, *, render_mode: str | None = None, goal_radius: float = GOAL_RADIUS,
                  goal_speed: float = GOAL_SPEED, max_steps: int = MAX_STEPS) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        _check_choice(render_mode, "render_mode", GYMNASIUM_RENDER_MODES)
         self._env = ReacherEnv(num_envs, goal_radius=goal_radius, goal_speed=goal_speed,
                                render_mode=render_mode, max_steps=max_steps)
         self.num_envs = self._env.num_arms
@@ -2272,8 +2264,7 @@ class ReacherArmEnv(gymnasium.Env):
 
     def __init__(self, render_mode: str | None = None, *, goal_radius: float = GOAL_RADIUS, goal_speed: float = GOAL_SPEED,
                  max_steps: int = MAX_STEPS) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        _check_choice(render_mode, "render_mode", GYMNASIUM_RENDER_MODES)
         self.render_mode = render_mode
         self._env = ReacherEnv(1, goal_radius=goal_radius, goal_speed=goal_speed, render_mode=render_mode,
                                max_steps=max_steps)
@@ -2314,7 +2305,167 @@ if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's relo
 
 
 # ---------------------------------------------------------------------------
-# 10. The command line
+# 10. Where the time goes: the benchmarks behind `python reacher_lib.py bench`
+# ---------------------------------------------------------------------------
+
+
+def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 5) -> dict:
+    """Time `steps` environment steps, and bare PyBullet stepping of the same bodies, in one run.
+
+    The two are timed alternately, `repeats` times each; the times are the best runs (the least
+    disturbed by other work on the machine) and the ratio is the median of the repeats' ratios. The
+    bare run is what any torque-driven PyBullet simulation of these bodies must do: set the same
+    torques and call `stepSimulation`, 4 times per environment step (`ReacherEnv.bare_physics_step`).
+    The actions are held fixed, so the arms spin up to the speed cap and stay there: the
+    environment's most expensive case (the cap's joint-state write happens every physics step).
+    """
+    with ReacherEnv(num_arms, seed=0, max_steps=steps) as env:
+        actions = random_policy(env, seed=0)(None) * 0.5
+        torques = MAX_TORQUE * actions
+
+        def run_env() -> None:
+            for _ in rollout(env, lambda obs: actions):
+                pass
+
+        def run_bare() -> None:
+            env.reset()
+            for _ in range(steps * PHYSICS_STEPS_PER_STEP):
+                env.bare_physics_step(torques)
+
+        times = np.array([[_best_time(run, 1) for run in (run_env, run_bare)] for _ in range(repeats)])
+    env_seconds, bare_seconds = times.min(axis=0)
+    return {
+        "num_arms": num_arms,
+        "steps": steps,
+        "env_steps_per_second": steps / env_seconds,
+        "arm_steps_per_second": steps * num_arms / env_seconds,
+        "episode_seconds": env_seconds * MAX_STEPS / steps,
+        "bare_physics_steps_per_second": steps * PHYSICS_STEPS_PER_STEP / bare_seconds,
+        "env_over_bare": float(np.median(times[:, 0] / times[:, 1])),
+    }
+
+
+def _best_time(fn: Callable[[], None], repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def _timed_steps(env: ReacherEnv, agent: DDPGAgent, steps: int) -> dict[str, float]:
+    """Seconds spent in physics (env.step), acting, storing and learning over `steps` steps of the
+    training loop, starting a new episode when one ends; timed through the environment's
+    `step_seconds` and the agent's `learn_seconds`."""
+    seconds = dict.fromkeys(("physics", "act", "store", "learn"), 0.0)
+
+    def timed_act(obs: np.ndarray) -> np.ndarray:
+        start = time.perf_counter()
+        actions = agent.act(obs)
+        seconds["act"] += time.perf_counter() - start
+        return actions
+
+    start, physics, learn = time.perf_counter(), env.step_seconds, agent.learn_seconds
+    while steps > 0:
+        agent.reset()
+        for step in rollout(env, timed_act, steps=min(steps, env.max_steps)):
+            agent.step(*step[:5])
+            steps -= 1
+    seconds["physics"] = env.step_seconds - physics
+    seconds["learn"] = agent.learn_seconds - learn
+    seconds["store"] = time.perf_counter() - start - seconds["physics"] - seconds["act"] - seconds["learn"]
+    return seconds
+
+
+def benchmark_learner(config: DDPGConfig | None = None, updates: int = 300, repeats: int = 3) -> dict:
+    """Learning updates per second and the time of one `act` for 20 arms, at `config` (the default)."""
+    config = dataclasses.replace(DDPGConfig() if config is None else config, warmup_steps=0)  # act uses the actor
+    rng = np.random.default_rng(0)
+    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 20, config, seed=0,
+                      obs_scale=OBSERVATION_SCALE)
+    for _ in range(max(1, config.batch_size // 20 + 1)):
+        agent.buffer.add(rng.normal(size=(20, 33)), rng.uniform(-1, 1, (20, 4)), rng.uniform(0, 0.04, 20),
+                         rng.normal(size=(20, 33)), np.zeros(20, dtype=bool), config.gamma)
+    batches = [agent.buffer.sample(config.batch_size) for _ in range(updates)]
+    update_seconds = _best_time(lambda: [agent.learn(b) for b in batches], repeats) / updates
+    obs = rng.normal(size=(20, 33)).astype(np.float32)
+    act_seconds = _best_time(lambda: [agent.act(obs) for _ in range(1000)], repeats) / 1000
+    sample_seconds = _best_time(lambda: [agent.buffer.sample(config.batch_size) for _ in range(1000)], repeats) / 1000
+    return {"updates_per_second": 1 / update_seconds, "update_ms": 1e3 * update_seconds,
+            "sample_ms": 1e3 * sample_seconds, "act_ms": 1e3 * act_seconds, "torch_threads": torch.get_num_threads()}
+
+
+def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_steps: int = MAX_STEPS) -> dict:
+    """The training loop's time split into physics, acting, storing and learning, for the warm-up,
+    the first learning episode (the most updates) and a late one (the fewest, once learn_slowdown
+    has slowed learning to its floor); and what 100 episodes (the fewest that can solve) cost."""
+    config = DDPGConfig() if config is None else config
+
+    def split(seconds: dict[str, float], updates: int) -> dict:
+        total = sum(seconds.values())
+        return {"episode_seconds": total, **{f"{k}_seconds": v for k, v in seconds.items()},
+                "physics_share": seconds["physics"] / total if total else 0.0, "updates": updates}
+
+    slowest = max(range(100), key=lambda e: (config.learning_interval(e), -e))  # the first with the fewest updates
+    with ReacherEnv(20, seed=seed, max_steps=max_steps) as env:
+        agent = DDPGAgent.for_env(env, config, seed=seed)
+        warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
+        warmup = split(_timed_steps(env, agent, warmup_episodes * env.max_steps), 0)
+        before = agent.updates
+        early = split(_timed_steps(env, agent, env.max_steps), agent.updates - before)
+        # The late episode: an agent that learns at that episode's interval, from the same buffer.
+        late_agent = DDPGAgent.for_env(env, dataclasses.replace(config, learn_every=config.learning_interval(slowest),
+                                                                learn_slowdown=None, warmup_steps=0), seed=seed)
+        late_agent.buffer = agent.buffer
+        late = split(_timed_steps(env, late_agent, env.max_steps), late_agent.updates)
+    # 100 episodes: the warm-up, then per episode the late one's cost without learning, plus its updates
+    per_update = early["learn_seconds"] / max(early["updates"], 1)
+    base = late["episode_seconds"] - late["learn_seconds"]
+    updates = [env.max_steps // config.learning_interval(e) * config.learn_times for e in range(warmup_episodes, 100)]
+    seconds = warmup["episode_seconds"] * warmup_episodes + base * len(updates) + per_update * sum(updates)
+    physics = warmup["physics_seconds"] * warmup_episodes + late["physics_seconds"] * len(updates)
+    scale = MAX_STEPS / max_steps
+    return {"warmup": warmup, "early": early, "late": late, "late_episode": slowest + 1,
+            "updates_for_100_episodes": sum(updates), "minutes_for_100_episodes": scale * seconds / 60,
+            "physics_share_for_100_episodes": physics / seconds}
+
+
+def benchmark_scaling(arm_counts: tuple[int, ...] = (1, 5, 20, 50, 100), steps: int = 200) -> list[dict]:
+    """The cost of a 1000-step episode for each number of arms: the environment, and the learner
+    (acting, storing and the 1000 updates), measured over `steps` steps and scaled up."""
+    rows = []
+    for n in arm_counts:
+        with ReacherEnv(n, seed=0) as env:
+            agent = DDPGAgent.for_env(env, DDPGConfig(warmup_steps=0, learn_slowdown=None), seed=0)
+            _timed_steps(env, agent, math.ceil(2 * agent.config.batch_size / n) + agent.config.n_step)  # to learn from
+            seconds = _timed_steps(env, agent, steps)
+        scale = MAX_STEPS / steps
+        rows.append({"num_arms": n, "env_episode_seconds": scale * seconds["physics"],
+                     "learner_episode_seconds": scale * (seconds["act"] + seconds["store"] + seconds["learn"]),
+                     "arm_steps_per_second": steps * n / seconds["physics"]})
+    return rows
+
+
+def plot_scaling(rows: list[dict], ax=None):
+    """Seconds per 1000-step episode against the number of arms, environment and learner apart."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 3.6))
+    arms = [r["num_arms"] for r in rows]
+    ax.plot(arms, [r["env_episode_seconds"] for r in rows], "o-", label="environment (physics and reads)")
+    ax.plot(arms, [r["learner_episode_seconds"] for r in rows], "s-", label="learner (act, store, 1000 updates)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xticks(arms, [str(a) for a in arms])
+    ax.set_xlabel("arms")
+    ax.set_ylabel("seconds per episode")
+    ax.legend()
+    ax.grid(alpha=0.3, which="both")
+    return ax
+
+
+# ---------------------------------------------------------------------------
+# 11. The command line
 # ---------------------------------------------------------------------------
 
 
@@ -2322,24 +2473,21 @@ if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's relo
 SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "notebooks", "trained_agent.pt")
 
 
-def _cmd_train(args: argparse.Namespace) -> None:
-    import resource
+EVALUATION_SEED = 1000  # `evaluate` and `render` start here: seeds 0 to 999 are for training runs
 
-    config = args.config
+
+def _cmd_train(args: argparse.Namespace) -> None:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     out = args.resume or args.out
     checkpoint = os.path.join(out, "checkpoint.pt")
+    config = args.config
     if args.resume:  # the run goes on with its own configuration
         try:
-            config = DDPGConfig(**_load_checkpoint(checkpoint)["agent"]["config"])
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            config = DDPGAgent.from_checkpoint(checkpoint).config
+        except (OSError, ValueError) as exc:
             sys.exit(f"reacher_lib.py: train --resume: {out}/checkpoint.pt is not a training run to resume: {exc}")
-    try:
-        os.makedirs(out, exist_ok=True)
-        _check_writable(out)
-    except OSError as exc:
-        sys.exit(f"reacher_lib.py: train: cannot write to {out}: {exc.strerror or exc}")
+    _make_writable_folder(out, "train")
     with ReacherEnv(seed=args.seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=args.seed)
         try:
@@ -2349,23 +2497,31 @@ def _cmd_train(args: argparse.Namespace) -> None:
             sys.exit(f"reacher_lib.py: train: {exc}")
         agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
     history.write_csv(os.path.join(out, "scores.csv"))
-    fig = plt.figure(figsize=(8, 4))
-    plot_scores(history, ax=fig.gca())
-    fig.savefig(os.path.join(out, "scores.png"), dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    summary = {**history.summary(),
-               "peak_memory_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-               "seed": args.seed, "config": dataclasses.asdict(config), "torch_threads": torch.get_num_threads(),
-               "resumed": bool(args.resume), "command": "python reacher_lib.py " + " ".join(args.argv)}
-    with open(os.path.join(out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
+    history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, config=dataclasses.asdict(config),
+                          torch_threads=torch.get_num_threads(), resumed=bool(args.resume),
+                          command=" ".join(["python reacher_lib.py", *args.argv]))
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
-    window = "" if summary["final_window_mean"] is None else \
-        f", last {min(100, summary['episodes'])}-episode mean {summary['final_window_mean']:.2f}"
-    print(f"{solved}: {summary['episodes']} episodes, {summary['wall_seconds'] / 60:.1f} minutes{window}; wrote {out}/")
+    episodes = len(history.episode_scores)
+    window = f", last {min(history.window, episodes)}-episode mean {history.window_means[-1]:.2f}" if episodes else ""
+    print(f"{solved}: {episodes} episodes, {history.wall_seconds / 60:.1f} minutes{window}; wrote {out}/")
     if history.interrupted:  # Ctrl-C: everything is saved; tell the shell it was interrupted
         print(f"interrupted: continue with `python reacher_lib.py train --resume {out}`", file=sys.stderr)
         sys.exit(130)
+
+
+def _make_writable_folder(folder: str, command: str) -> None:
+    """Make `folder` if it is missing; exit with one line now, not after minutes of work, if it takes no files."""
+    try:
+        os.makedirs(folder, exist_ok=True)
+        _check_writable(folder)
+    except OSError as exc:
+        sys.exit(f"reacher_lib.py: {command}: cannot write to {folder}: {exc.strerror or exc}")
+
+
+def _save_figure(ax, path: str) -> None:
+    ax.figure.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(ax.figure)
 
 
 def _check_writable(folder: str) -> None:
@@ -2398,12 +2554,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 
 def _cmd_render(args: argparse.Namespace) -> None:
     agent = _load_agent(args.checkpoint)
-    folder = os.path.dirname(os.path.abspath(args.out))
-    try:  # a missing folder is made; an unwritable one is said now, not after the recording
-        os.makedirs(folder, exist_ok=True)
-        _check_writable(folder)
-    except OSError as exc:
-        sys.exit(f"reacher_lib.py: render: cannot write {args.out}: {exc.strerror or exc}")
+    _make_writable_folder(os.path.dirname(os.path.abspath(args.out)), "render")
     with ReacherEnv(agent.num_arms, seed=args.seed) as env:
         recording = record_episode(env, greedy_policy(agent), seed=args.seed, steps=args.steps, every=args.every)
     save_gif(recording["frames"], args.out)
@@ -2435,7 +2586,7 @@ def _cmd_bench(args: argparse.Namespace) -> None:
     if args.plot:
         ax = plot_scaling(result["scaling"])
         ax.set_title("reacher_lib bench: one episode's cost")
-        ax.figure.savefig(args.plot, dpi=100, bbox_inches="tight")
+        _save_figure(ax, args.plot)
     if args.json:
         print(json.dumps(result))
         return
@@ -2490,7 +2641,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
     train_cmd.add_argument("--seed", type=int, default=0)
-    train_cmd.add_argument("--max-episodes", type=_positive_int, default=300)
+    train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES)
     train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
                            "scores.png and summary.json (default: runs/train)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -2504,7 +2655,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
                               help="a checkpoint from `train` or `DDPGAgent.save` (default: the shipped agent)")
     evaluate_cmd.add_argument("--episodes", type=_positive_int, default=5)
-    evaluate_cmd.add_argument("--seed", type=int, default=1000)
+    evaluate_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED)
     evaluate_cmd.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate_cmd.set_defaults(run=_cmd_evaluate)
     render_cmd = commands.add_parser("render", help="save an animated GIF of a trained agent's arms")
@@ -2512,7 +2663,7 @@ def build_parser() -> argparse.ArgumentParser:
     render_cmd.add_argument("--out", required=True, help="the GIF file to write")
     render_cmd.add_argument("--steps", type=_positive_int, default=250, help="steps to record (default 250 = 20 s)")
     render_cmd.add_argument("--every", type=_positive_int, default=5, help="record every N-th step")
-    render_cmd.add_argument("--seed", type=int, default=1000)
+    render_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED)
     render_cmd.set_defaults(run=_cmd_render)
     baselines = commands.add_parser("baselines", help="score the random and the scripted policy")
     baselines.add_argument("--episodes", type=_positive_int, default=1)

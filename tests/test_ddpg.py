@@ -13,7 +13,7 @@ def transitions(arms, start=0, obs_size=3, action_size=2):
     """Transitions whose every entry is its global index, so tests can see which ones were kept."""
     ids = np.arange(start, start + arms, dtype=np.float32)
     return (np.repeat(ids[:, None], obs_size, 1), np.repeat(ids[:, None], action_size, 1), ids,
-            np.repeat(ids[:, None], obs_size, 1) + 0.5, np.zeros(arms))
+            np.repeat(ids[:, None], obs_size, 1) + 0.5, np.zeros(arms), np.full(arms, 0.99))
 
 
 # -- replay buffer -----------------------------------------------------------------------------
@@ -53,8 +53,8 @@ def test_buffer_samples_float32_tensors_of_stored_transitions():
 
 def test_buffer_keeps_the_terminated_flag_apart_from_truncation():
     buffer = rl.ReplayBuffer(10, 3, 2, seed=0)
-    obs, actions, rewards, next_obs, _ = transitions(2)
-    buffer.add(obs, actions, rewards, next_obs, np.array([True, False]))
+    obs, actions, rewards, next_obs, _, discounts = transitions(2)
+    buffer.add(obs, actions, rewards, next_obs, np.array([True, False]), discounts)
     assert buffer.terminated[:2].tolist() == [1.0, 0.0]
 
 
@@ -74,11 +74,13 @@ def test_buffer_refuses_to_sample_more_than_it_holds():
 
 def test_buffer_rejects_mismatched_shapes():
     buffer = rl.ReplayBuffer(100, 3, 2)
-    obs, actions, rewards, next_obs, terminated = transitions(4)
+    obs, actions, rewards, next_obs, terminated, discounts = transitions(4)
     with pytest.raises(ValueError, match="actions must have shape \\(4, 2\\)"):
-        buffer.add(obs, actions[:3], rewards, next_obs, terminated)
+        buffer.add(obs, actions[:3], rewards, next_obs, terminated, discounts)
     with pytest.raises(ValueError, match="obs"):
-        buffer.add(obs[:, :2], actions, rewards, next_obs, terminated)
+        buffer.add(obs[:, :2], actions, rewards, next_obs, terminated, discounts)
+    with pytest.raises(ValueError, match="discounts"):
+        buffer.add(obs, actions, rewards, next_obs, terminated, discounts[:3])
     assert len(buffer) == 0  # nothing half-written
     with pytest.raises(ValueError, match="capacity"):
         rl.ReplayBuffer(0, 3, 2)
@@ -252,10 +254,10 @@ def test_learn_returns_losses_and_moves_the_targets_by_tau():
     for _ in range(10):
         agent.step(rng.normal(size=(2, 33)), rng.uniform(-1, 1, (2, 4)), rng.random(2), rng.normal(size=(2, 33)),
                    np.zeros(2))
-    target_before = [p.clone() for p in agent.critic_target.parameters()]
+    target_before = [p.clone() for p in agent.critic_targets[0].parameters()]
     losses = agent.learn(agent.buffer.sample(16))
     assert set(losses) == {"critic_loss", "actor_loss"} and all(np.isfinite(list(losses.values())))
-    for t, b, l in zip(agent.critic_target.parameters(), target_before, agent.critic_local.parameters()):
+    for t, b, l in zip(agent.critic_targets[0].parameters(), target_before, agent.critics[0].parameters()):
         torch.testing.assert_close(t, 0.25 * l + 0.75 * b)
 
 
@@ -263,9 +265,10 @@ def test_td_target_bootstraps_unless_terminated():
     agent = rl.DDPGAgent(3, 1, 1, rl.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), batch_size=2,
                                                 gamma=0.9, n_step=1, lr_critic=1e-9, lr_actor=1e-9, grad_clip=None), seed=0)
     obs = torch.zeros(2, 3)
-    batch = rl.Batch(obs, torch.zeros(2, 1), torch.tensor([1.0, 1.0]), obs + 1, torch.tensor([0.0, 1.0]))
-    next_q = agent.critic_target(batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1).detach()
-    q = agent.critic_local(batch.obs, batch.actions).squeeze(1).detach()
+    batch = rl.Batch(obs, torch.zeros(2, 1), torch.tensor([1.0, 1.0]), obs + 1, torch.tensor([0.0, 1.0]),
+                     torch.tensor([0.9, 0.9]))
+    next_q = agent.critic_targets[0](batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1).detach()
+    q = agent.critics[0](batch.obs, batch.actions).squeeze(1).detach()
     expected_target = torch.tensor([1.0 + 0.9 * next_q[0].item(), 1.0])
     loss = agent.learn(batch)["critic_loss"]
     assert loss == pytest.approx(((q - expected_target) ** 2).mean().item(), rel=1e-5)
@@ -366,6 +369,36 @@ def test_n_step_transitions_sum_discounted_rewards_and_stop_at_a_terminal_step()
     agent.reset()  # a new episode starts a new window
     agent.step(np.zeros((2, 3)), np.zeros((2, 1)), np.ones(2), np.zeros((2, 3)), np.zeros(2))
     assert len(buffer) == 6
+    np.testing.assert_allclose(buffer.discounts[:6], 0.5**3)  # each sample's own discount: gamma ** 3
+
+
+def test_n_step_returns_alone_give_the_transition_begun_n_steps_ago():
+    returns = rl.NStepReturns(n=2, gamma=0.9)
+    assert returns.push(np.zeros((1, 3)), np.zeros((1, 1)), [1.0], np.ones((1, 3)), [False]) is None
+    obs, actions, ret, next_obs, terminated, discount = returns.push(
+        np.ones((1, 3)), np.ones((1, 1)), [2.0], np.full((1, 3), 2.0), [False])
+    assert obs[0, 0] == 0.0 and next_obs[0, 0] == 2.0 and ret[0] == pytest.approx(1 + 0.9 * 2)
+    assert not terminated[0] and discount == pytest.approx(0.81)
+    returns.reset()
+    assert returns.push(np.zeros((1, 3)), np.zeros((1, 1)), [1.0], np.ones((1, 3)), [False]) is None
+    with pytest.raises(ValueError, match="gamma must be in \\[0, 1\\]"):
+        rl.NStepReturns(3, 1.5)
+
+
+def test_learn_is_its_named_losses_in_sequence():
+    """critic_loss and actor_loss are what learn steps on: the textbook formulas on a real batch."""
+    agent = filled_agent()
+    batch = agent.buffer.sample(16)
+    with torch.no_grad():
+        next_q = agent.critic_targets[0](batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1)
+        y = batch.rewards + batch.discounts * (1 - batch.terminated) * next_q
+        expected_critic = ((agent.critics[0](batch.obs, batch.actions).squeeze(1) - y) ** 2).mean()
+        expected_actor = -agent.critics[0](batch.obs, agent.actor_local(batch.obs)).mean()
+    critic_loss, actor_loss = agent.critic_loss(batch), agent.actor_loss(batch)
+    torch.testing.assert_close(critic_loss, expected_critic)
+    torch.testing.assert_close(actor_loss, expected_actor)
+    assert critic_loss.requires_grad and actor_loss.requires_grad
+    assert agent.learn(batch)["critic_loss"] == pytest.approx(critic_loss.item())
 
 
 # -- TD3's options -----------------------------------------------------------------------------
@@ -386,26 +419,26 @@ def test_twin_critics_take_the_smaller_target():
     batch = agent.buffer.sample(16)
     with torch.no_grad():
         next_actions = agent.actor_target(batch.next_obs)
-        q1 = agent.critic_target(batch.next_obs, next_actions).squeeze(1)
-        q2 = agent.critic_target_2(batch.next_obs, next_actions).squeeze(1)
+        q1 = agent.critic_targets[0](batch.next_obs, next_actions).squeeze(1)
+        q2 = agent.critic_targets[1](batch.next_obs, next_actions).squeeze(1)
         assert not torch.allclose(q1, q2)  # two differently initialised critics
         target = batch.rewards + 0.9 * torch.minimum(q1, q2)
         expected = sum(((critic(batch.obs, batch.actions).squeeze(1) - target) ** 2).mean()
-                       for critic in (agent.critic_local, agent.critic_local_2))
+                       for critic in (agent.critics[0], agent.critics[1]))
     assert agent.learn(batch)["critic_loss"] == pytest.approx(expected.item(), rel=1e-5)
 
 
 def test_policy_delay_updates_the_actor_and_targets_every_nth_update():
     agent = filled_agent(policy_delay=3)
     actor_before = [p.clone() for p in agent.actor_local.parameters()]
-    target_before = [p.clone() for p in agent.critic_target.parameters()]
+    target_before = [p.clone() for p in agent.critic_targets[0].parameters()]
     for update in range(1, 4):
-        critic_before = [p.clone() for p in agent.critic_local.parameters()]
+        critic_before = [p.clone() for p in agent.critics[0].parameters()]
         agent.learn(agent.buffer.sample(16))
         moved = lambda net, before: any(not torch.equal(p, b) for p, b in zip(net.parameters(), before))
-        assert moved(agent.critic_local, critic_before)  # the critic learns every time
+        assert moved(agent.critics[0], critic_before)  # the critic learns every time
         assert moved(agent.actor_local, actor_before) == (update == 3)
-        assert moved(agent.critic_target, target_before) == (update == 3)
+        assert moved(agent.critic_targets[0], target_before) == (update == 3)
 
 
 def test_target_smoothing_is_seeded_and_changes_the_update():
@@ -413,7 +446,7 @@ def test_target_smoothing_is_seeded_and_changes_the_update():
         agent = filled_agent(**config)
         for _ in range(5):
             agent.learn(agent.buffer.sample(16))
-        return torch.cat([p.flatten() for p in agent.critic_local.parameters()])
+        return torch.cat([p.flatten() for p in agent.critics[0].parameters()])
 
     smoothed = critic_after(target_noise=0.2)
     torch.testing.assert_close(smoothed, critic_after(target_noise=0.2), rtol=0, atol=0)
@@ -425,10 +458,10 @@ def test_twin_critic_agent_round_trips_and_refuses_a_single_critic_checkpoint(tm
     agent.learn(agent.buffer.sample(16))
     agent.save(tmp_path / "twin.pt")
     copy = rl.DDPGAgent.from_checkpoint(tmp_path / "twin.pt")
-    for a, b in zip(agent.critic_target_2.parameters(), copy.critic_target_2.parameters()):
+    for a, b in zip(agent.critic_targets[1].parameters(), copy.critic_targets[1].parameters()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     filled_agent().save(tmp_path / "single.pt")
-    with pytest.raises(ValueError, match="critic_local_2"):
+    with pytest.raises(ValueError, match="1 critic"):
         filled_agent(twin_critics=True).load(tmp_path / "single.pt")
 
 
@@ -444,15 +477,15 @@ def test_learn_slowdown_halves_the_update_rate_every_n_episodes_down_to_its_floo
     rates = []
     for _ in range(7):
         agent.reset()
-        rates.append(agent.learn_every)
+        rates.append(agent.learning_interval)
     assert rates == [1, 1, 2, 2, 4, 4, 4]
     obs = np.zeros((2, 33))
     for _ in range(40):  # the buffer fills past a batch in 8 steps; then one update every 4 steps
         agent.step(obs, agent.act(obs), np.zeros(2), obs, np.zeros(2))
     assert agent.updates == len([s for s in range(1, 41) if s % 4 == 0 and 2 * (s - 2) >= 16])
     agent.save(tmp_path / "slow.pt")
-    assert rl.DDPGAgent.from_checkpoint(tmp_path / "slow.pt").learn_every == 4  # resumes at the same rate
+    assert rl.DDPGAgent.from_checkpoint(tmp_path / "slow.pt").learning_interval == 4  # resumes at the same rate
     steady = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(**{**SMALL, "learn_slowdown": None}), seed=0)
     for _ in range(30):
         steady.reset()
-    assert steady.learn_every == 1  # None: the same rate throughout
+    assert steady.learning_interval == 1  # None: the same rate throughout

@@ -287,6 +287,36 @@ def test_evaluate_returns_a_score_per_episode_and_arm():
             rl.evaluate(env, lambda obs: np.zeros((3, 4)), episodes=0)
 
 
+def test_rollout_is_one_episode_a_step_at_a_time():
+    with rl.ReacherEnv(2, seed=0, max_steps=30) as env:
+        steps = list(rl.rollout(env, lambda obs: np.zeros((2, 4)), seed=4))
+        assert len(steps) == 30 and steps[-1].truncated.all() and not steps[-2].truncated.any()
+        np.testing.assert_array_equal(steps[1].obs, steps[0].next_obs)  # each step starts where the last ended
+        assert len(list(rl.rollout(env, lambda obs: np.zeros((2, 4)), steps=7))) == 7
+        first = [s.rewards for s in rl.rollout(env, rl.scripted_policy(env), seed=4)]
+        again = [s.rewards for s in rl.rollout(env, rl.scripted_policy(env), seed=4)]
+        np.testing.assert_array_equal(first, again)  # the seed resets the goals
+
+
+def test_step_seconds_counts_the_time_spent_in_step_and_goal_speed_is_checked_when_set(env):
+    before = env.step_seconds
+    env.reset(seed=0)
+    env.step(np.zeros((20, 4)))
+    assert env.step_seconds > before
+    env.goal_speed = 0.5
+    assert env.goal_speed == 0.5
+    for bad in (-1.0, float("nan"), "fast"):
+        with pytest.raises(ValueError, match="goal_speed must be >= 0"):
+            env.goal_speed = bad
+
+
+def test_bare_physics_steps_need_a_reset_before_the_next_step(env):
+    env.reset(seed=0)
+    env.bare_physics_step(np.zeros((20, 4)))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros((20, 4)))
+
+
 def test_actions_are_world_frame_torques_on_the_segments(env):
     env.reset(seed=12)
     # hanging straight down, world x and y are exactly the joints' axes
@@ -302,7 +332,6 @@ def test_actions_are_world_frame_torques_on_the_segments(env):
 def test_more_arms_than_one_body_holds_work_alike():
     # PyBullet's joint-array calls take fewer than 128 joints: 30 arms are two bodies (25 + 5)
     env = rl.ReacherEnv(30, seed=0, max_steps=150)
-    assert len(env._bodies) == 2
     obs, _ = env.reset(seed=0)
     assert obs.shape == (30, 33)
     np.testing.assert_allclose(obs[:, rl.OBSERVATION_LAYOUT["hand_position"]], [[0, 0, -13]] * 30, atol=1e-9)

@@ -13,10 +13,10 @@ import reacher_lib as rl
 class NoWrapBuffer(rl.ReplayBuffer):
     """Wrong: stops storing once full instead of overwriting the oldest."""
 
-    def add(self, obs, actions, rewards, next_obs, terminated):
+    def add(self, obs, actions, rewards, next_obs, terminated, discounts):
         room = self.capacity - len(self)
         if room > 0:
-            super().add(obs[:room], actions[:room], rewards[:room], next_obs[:room], terminated[:room])
+            super().add(obs[:room], actions[:room], rewards[:room], next_obs[:room], terminated[:room], discounts[:room])
 
 
 class MixedRowsBuffer(rl.ReplayBuffer):
@@ -40,7 +40,7 @@ class OversamplingBuffer(rl.ReplayBuffer):
     def sample(self, batch_size):
         index = self._rng.integers(0, self.capacity, batch_size)
         return rl.Batch(*(torch.from_numpy(a[index]) for a in
-                          (self.obs, self.actions, self.rewards, self.next_obs, self.terminated)))
+                          (self.obs, self.actions, self.rewards, self.next_obs, self.terminated, self.discounts)))
 
 
 def test_replay_buffer_checker_passes_the_reference(capsys):

@@ -84,7 +84,7 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert summary["torch_threads"] == 1 and "--set batch_size=128" in summary["command"]
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert rows[0].startswith("episode,score,window_mean,arm_0") and len(rows) == 3
-    assert summary["resumed"] is False
+    assert summary["resumed"] is False and summary["window"] == 100 and summary["peak_memory_mib"] > 100
     # --resume DIR goes on from DIR/checkpoint.pt, with the run's own configuration
     done = run_cli("train", "--resume", str(tmp_path), "--max-episodes", "3", "--quiet", "--threads", "1", timeout=900)
     assert done.returncode == 0, done.stderr

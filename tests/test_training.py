@@ -113,7 +113,7 @@ def test_ctrl_c_stops_cleanly_saves_and_returns_what_there_is(tmp_path, monkeypa
     assert history.interrupted and len(history.episode_scores) == 2
     assert agent.episodes == 2  # the unfinished third episode does not count
     state = torch.load(path, weights_only=True)
-    assert state["arm_scores"].shape == (2, 2)
+    assert state["training"]["arm_scores"].shape == (2, 2)
 
 
 def test_a_nan_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
@@ -201,9 +201,9 @@ def test_training_benchmark_splits_the_loop_and_leaves_the_agent_as_it_was():
     assert 0 < split["physics_share_for_100_episodes"] < 1
     env = rl.ReacherEnv(2, seed=0, max_steps=30)
     agent = rl.DDPGAgent.for_env(env, config, seed=0)
-    rl._timed_steps(env, agent, 60)
-    assert "learn" not in vars(agent)  # the timing wrapper is gone again
-    assert agent.updates == 60 - 40  # and it trained as train() would
+    seconds = rl._timed_steps(env, agent, 60)
+    assert agent.updates == 60 - 40 and agent.episodes == 2  # it trained as train() would
+    assert seconds["learn"] == pytest.approx(agent.learn_seconds) and seconds["physics"] == pytest.approx(env.step_seconds)
 
 
 def test_scaling_benchmark_has_a_row_per_arm_count_and_plots():

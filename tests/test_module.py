@@ -1,0 +1,52 @@
+"""reacher_lib.py reads top to bottom, a section at a time, as its docstring promises."""
+
+import ast
+import pathlib
+import re
+
+import reacher_lib as rl
+
+SOURCE = pathlib.Path(rl.__file__).read_text()
+TREE = ast.parse(SOURCE)
+LIBRARIES = {"pb", "torch", "np", "nn", "F", "sys", "os", "math", "ctypes", "gymnasium", "plt"}
+
+
+def section_starts() -> list[tuple[int, int]]:
+    """(line, number) of each "# N. Title" banner."""
+    return [(i + 1, int(m.group(1))) for i, line in enumerate(SOURCE.splitlines())
+            if (m := re.match(r"# (\d+)\. ", line))]
+
+
+def section_of(line: int) -> int:
+    return max([number for start, number in section_starts() if start <= line], default=0)
+
+
+def test_sections_are_numbered_in_order_as_the_docstring_lists_them():
+    numbers = [number for _, number in section_starts()]
+    assert numbers == list(range(1, len(numbers) + 1))
+    listed = re.findall(r"^(\d+)\. ", rl.__doc__, flags=re.M)
+    assert [int(n) for n in listed] == numbers
+
+
+def test_each_section_uses_only_names_defined_above_it():
+    defined = {}
+    for node in TREE.body:
+        names = [node.name] if isinstance(node, (ast.FunctionDef, ast.ClassDef)) else \
+            [t.id for t in getattr(node, "targets", [getattr(node, "target", None)]) if isinstance(t, ast.Name)]
+        for name in names:
+            defined.setdefault(name, section_of(node.lineno))
+    later = [(getattr(node, "name", node.lineno), n.id) for node in TREE.body for n in ast.walk(node)
+             if isinstance(n, ast.Name) and defined.get(n.id, 0) > section_of(node.lineno)]
+    assert later == []
+
+
+def test_no_code_reaches_into_another_objects_private_attributes():
+    reaching = []
+    for node in TREE.body:
+        own = {"self", "cls", getattr(node, "name", None)}
+        for n in ast.walk(node):
+            if isinstance(n, ast.Attribute) and n.attr.startswith("_") and not n.attr.startswith("__") \
+                    and n.attr != "_fields":  # a NamedTuple's public field list
+                if not (isinstance(n.value, ast.Name) and n.value.id in own | LIBRARIES):
+                    reaching.append((n.lineno, ast.unparse(n)))
+    assert reaching == []
