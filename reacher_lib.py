@@ -127,6 +127,7 @@ ANGULAR_DRAG = 0.05  # Unity's angular drag: each physics step scales a body's a
 PHYSICS_DT = 0.02  # seconds per physics step
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
+NUM_ARMS = 20  # the course's version of the task; the original also shipped one arm
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
 SOLVE_THRESHOLD = 30.0  # solved: the mean episode score over SOLVE_WINDOW consecutive episodes reaches this
 SOLVE_WINDOW = 100
@@ -257,7 +258,7 @@ class ReacherEnv:
 
     def __init__(
         self,
-        num_arms: int = 20,
+        num_arms: int = NUM_ARMS,
         *,
         seed: int | None = None,
         goal_radius: float = GOAL_RADIUS,
@@ -1800,10 +1801,8 @@ class ScoreTracker:
     """
 
     def __init__(self, threshold: float = SOLVE_THRESHOLD, window: int = SOLVE_WINDOW) -> None:
-        _check_positive_int(window, "window")
-        if not math.isfinite(threshold):
-            raise ValueError(f"threshold must be a finite number, got {threshold!r}")
-        self.threshold, self.window = float(threshold), int(window)
+        self.threshold = _check_number(threshold, "threshold", "a finite number")
+        self.window = _check_positive_int(window, "window")
         self.episode_scores: list[float] = []
         self.window_means: list[float] = []  # mean of the last `window` episodes (fewer at first)
         self.solved_at: int | None = None
@@ -2120,7 +2119,7 @@ class UnityEnvironment:
 
     def __init__(self, file_name: str | None = None, worker_id: int = 0, base_port: int = 5005,
                  curriculum=None, seed: int = 0, docker_training: bool = False, no_graphics: bool = True,
-                 *, num_agents: int = 20, max_steps: int = MAX_STEPS) -> None:
+                 *, num_agents: int = NUM_ARMS, max_steps: int = MAX_STEPS) -> None:
         if file_name is not None:
             print(f"reacher_lib: no Unity binary is needed, {file_name!r} is ignored: the Reacher runs in PyBullet")
         if curriculum is not None:
@@ -2213,7 +2212,7 @@ class ReacherVectorEnv(gymnasium.vector.VectorEnv):
     metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"],
                 "render_fps": 12.5}
 
-    def __init__(self, num_envs: int = 20, *, render_mode: str | None = None, goal_radius: float = GOAL_RADIUS,
+    def __init__(self, num_envs: int = NUM_ARMS, *, render_mode: str | None = None, goal_radius: float = GOAL_RADIUS,
                  goal_speed: float = GOAL_SPEED, max_steps: int = MAX_STEPS) -> None:
         _check_choice(render_mode, "render_mode", GYMNASIUM_RENDER_MODES)
         self._env = ReacherEnv(num_envs, goal_radius=goal_radius, goal_speed=goal_speed,
@@ -2309,7 +2308,7 @@ if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's relo
 # ---------------------------------------------------------------------------
 
 
-def benchmark_environment(num_arms: int = 20, steps: int = 1000, repeats: int = 5) -> dict:
+def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repeats: int = 5) -> dict:
     """Time `steps` environment steps, and bare PyBullet stepping of the same bodies, in one run.
 
     The two are timed alternately, `repeats` times each; the times are the best runs (the least
@@ -2381,15 +2380,14 @@ def _timed_steps(env: ReacherEnv, agent: DDPGAgent, steps: int) -> dict[str, flo
 def benchmark_learner(config: DDPGConfig | None = None, updates: int = 300, repeats: int = 3) -> dict:
     """Learning updates per second and the time of one `act` for 20 arms, at `config` (the default)."""
     config = dataclasses.replace(DDPGConfig() if config is None else config, warmup_steps=0)  # act uses the actor
-    rng = np.random.default_rng(0)
-    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 20, config, seed=0,
-                      obs_scale=OBSERVATION_SCALE)
-    for _ in range(max(1, config.batch_size // 20 + 1)):
-        agent.buffer.add(rng.normal(size=(20, 33)), rng.uniform(-1, 1, (20, 4)), rng.uniform(0, 0.04, 20),
-                         rng.normal(size=(20, 33)), np.zeros(20, dtype=bool), config.gamma)
+    rng, n, obs_size, action_size = np.random.default_rng(0), NUM_ARMS, ReacherEnv.observation_size, ReacherEnv.action_size
+    agent = DDPGAgent(obs_size, action_size, n, config, seed=0, obs_scale=OBSERVATION_SCALE)
+    for _ in range(max(1, config.batch_size // n + 1)):
+        agent.buffer.add(rng.normal(size=(n, obs_size)), rng.uniform(-1, 1, (n, action_size)),
+                         rng.uniform(0, 0.04, n), rng.normal(size=(n, obs_size)), np.zeros(n, dtype=bool), config.gamma)
     batches = [agent.buffer.sample(config.batch_size) for _ in range(updates)]
     update_seconds = _best_time(lambda: [agent.learn(b) for b in batches], repeats) / updates
-    obs = rng.normal(size=(20, 33)).astype(np.float32)
+    obs = rng.normal(size=(n, obs_size)).astype(np.float32)
     act_seconds = _best_time(lambda: [agent.act(obs) for _ in range(1000)], repeats) / 1000
     sample_seconds = _best_time(lambda: [agent.buffer.sample(config.batch_size) for _ in range(1000)], repeats) / 1000
     return {"updates_per_second": 1 / update_seconds, "update_ms": 1e3 * update_seconds,
@@ -2407,8 +2405,9 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
         return {"episode_seconds": total, **{f"{k}_seconds": v for k, v in seconds.items()},
                 "physics_share": seconds["physics"] / total if total else 0.0, "updates": updates}
 
-    slowest = max(range(100), key=lambda e: (config.learning_interval(e), -e))  # the first with the fewest updates
-    with ReacherEnv(20, seed=seed, max_steps=max_steps) as env:
+    episodes = SOLVE_WINDOW  # the fewest that can solve
+    slowest = max(range(episodes), key=lambda e: (config.learning_interval(e), -e))  # the first with the fewest updates
+    with ReacherEnv(NUM_ARMS, seed=seed, max_steps=max_steps) as env:
         agent = DDPGAgent.for_env(env, config, seed=seed)
         warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
         warmup = split(_timed_steps(env, agent, warmup_episodes * env.max_steps), 0)
@@ -2419,10 +2418,10 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
                                                                 learn_slowdown=None, warmup_steps=0), seed=seed)
         late_agent.buffer = agent.buffer
         late = split(_timed_steps(env, late_agent, env.max_steps), late_agent.updates)
-    # 100 episodes: the warm-up, then per episode the late one's cost without learning, plus its updates
+    # the warm-up, then per episode the late one's cost without learning, plus its updates
     per_update = early["learn_seconds"] / max(early["updates"], 1)
     base = late["episode_seconds"] - late["learn_seconds"]
-    updates = [env.max_steps // config.learning_interval(e) * config.learn_times for e in range(warmup_episodes, 100)]
+    updates = [env.max_steps // config.learning_interval(e) * config.learn_times for e in range(warmup_episodes, episodes)]
     seconds = warmup["episode_seconds"] * warmup_episodes + base * len(updates) + per_update * sum(updates)
     physics = warmup["physics_seconds"] * warmup_episodes + late["physics_seconds"] * len(updates)
     scale = MAX_STEPS / max_steps
@@ -2431,7 +2430,10 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
             "physics_share_for_100_episodes": physics / seconds}
 
 
-def benchmark_scaling(arm_counts: tuple[int, ...] = (1, 5, 20, 50, 100), steps: int = 200) -> list[dict]:
+SCALING_ARMS = (1, 5, 20, 50, 100)  # the arm counts of `bench`'s scaling table
+
+
+def benchmark_scaling(arm_counts: tuple[int, ...] = SCALING_ARMS, steps: int = 200) -> list[dict]:
     """The cost of a 1000-step episode for each number of arms: the environment, and the learner
     (acting, storing and the 1000 updates), measured over `steps` steps and scaled up."""
     rows = []
@@ -2667,17 +2669,17 @@ def build_parser() -> argparse.ArgumentParser:
     render_cmd.set_defaults(run=_cmd_render)
     baselines = commands.add_parser("baselines", help="score the random and the scripted policy")
     baselines.add_argument("--episodes", type=_positive_int, default=1)
-    baselines.add_argument("--arms", type=_positive_int, default=20)
+    baselines.add_argument("--arms", type=_positive_int, default=NUM_ARMS)
     baselines.add_argument("--seed", type=int, default=0)
     baselines.add_argument("--json", action="store_true", help="print one JSON object")
     baselines.set_defaults(run=_cmd_baselines)
     bench = commands.add_parser("bench", help="measure the environment, the learner, training's time split, and scaling")
-    bench.add_argument("--arms", type=_positive_int, default=20)
-    bench.add_argument("--steps", type=_positive_int, default=1000)
+    bench.add_argument("--arms", type=_positive_int, default=NUM_ARMS)
+    bench.add_argument("--steps", type=_positive_int, default=MAX_STEPS)
     bench.add_argument("--repeats", type=_positive_int, default=5)
     bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--scaling", type=_positive_int, nargs="+", default=[1, 5, 20, 50, 100], metavar="ARMS",
-                       help="arm counts for the scaling table (default 1 5 20 50 100)")
+    bench.add_argument("--scaling", type=_positive_int, nargs="+", default=list(SCALING_ARMS), metavar="ARMS",
+                       help=f"arm counts for the scaling table (default {' '.join(map(str, SCALING_ARMS))})")
     bench.add_argument("--plot", help="save the scaling plot to this PNG file")
     bench.set_defaults(run=_cmd_bench)
     return parser

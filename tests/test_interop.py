@@ -129,7 +129,6 @@ def test_course_api_takes_flat_and_list_actions_alike():
 
 def test_course_api_rejects_bad_actions_and_settings_clearly():
     env = UnityEnvironment(max_steps=5)
-    name = env.brain_names[0]
     env.reset()
     with pytest.raises(ValueError, match=r"\(20, 4\) or \(80,\)"):
         env.step(np.zeros((20, 3)))

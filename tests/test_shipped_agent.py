@@ -5,9 +5,7 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import torch
-import pytest
 
 import reacher_lib as rl
 
