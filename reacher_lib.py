@@ -13,7 +13,8 @@ One module that reads top to bottom in the order the notebooks teach it:
 8. evaluation, plots and pictures;
 9. using it from other code: the course's `UnityEnvironment`, and Gymnasium;
 10. where the time goes: the benchmarks;
-11. the command line (`python reacher_lib.py --help`).
+11. exercises for learners: the notebooks with their solutions taken out;
+12. the command line (`python reacher_lib.py --help`).
 
 Each section depends only on those above it.
 
@@ -516,21 +517,37 @@ class ReacherEnv:
 
     # -- pictures and lifetime -----------------------------------------------------------------
 
-    def render(self, width: int = 640, height: int = 480) -> np.ndarray:
-        """An RGB image (height, width, 3) uint8 of the arms and goals, from PyBullet's software renderer.
+    def render(self, width: int = 640, height: int = 480, arm: int | None = 0) -> np.ndarray:
+        """An RGB image (height, width, 3) uint8 from PyBullet's software renderer: arm `arm` (the
+        first by default) framed large, and all the arms small in the top right corner; with
+        `arm=None`, all the arms alone.
 
         Segments are orange, hands blue; a goal is red while its hand is outside it and turns green
         while the hand is in it, as the original's goals did.
         """
         self._check_open()
-        c = self._client
         self._place_goals()
         centre = (self._shoulders.min(axis=0) + self._shoulders.max(axis=0)) / 2 + [0, 0, -5]
         extent = float(np.ptp(self._shoulders[:, :2], axis=0).max()) + 2 * ARM_SPACING
-        view = pb.computeViewMatrixFromYawPitchRoll(centre.tolist(), distance=1.05 * extent, yaw=20,
-                                                    pitch=-50, roll=0, upAxisIndex=2, physicsClientId=c)
-        proj = pb.computeProjectionMatrixFOV(fov=45, aspect=width / height, nearVal=1.0,
-                                             farVal=4 * extent, physicsClientId=c)
+        overview = dict(target=centre, distance=1.05 * extent, yaw=20, pitch=-50)
+        if arm is None:
+            return self._camera(width, height, **overview)
+        if isinstance(arm, bool) or not isinstance(arm, (int, np.integer)) or not 0 <= arm < self.num_arms:
+            raise ValueError(f"arm must be None or an arm's number from 0 to {self.num_arms - 1}, got {arm!r}")
+        # the arm's reach: the goal's ring (radius 8, 1 below the shoulder) and the hand, 13 below at rest
+        image = self._camera(width, height, target=self._shoulders[arm] + [0, 0, -4], distance=30, yaw=-45, pitch=-30)
+        if self.num_arms > 1 and width >= 96 and height >= 72:
+            w, h, gap = width // 3, height // 3, max(2, width // 160)
+            image[gap:gap + h + 2, width - w - gap - 2:width - gap] = 40  # a dark frame around the overview
+            image[gap + 1:gap + 1 + h, width - w - gap - 1:width - gap - 1] = self._camera(w, h, **overview)
+        return image
+
+    def _camera(self, width: int, height: int, target, distance: float, yaw: float, pitch: float) -> np.ndarray:
+        c = self._client
+        view = pb.computeViewMatrixFromYawPitchRoll(list(map(float, target)), distance=distance, yaw=yaw,
+                                                    pitch=pitch, roll=0, upAxisIndex=2, physicsClientId=c)
+        proj = pb.computeProjectionMatrixFOV(fov=45, aspect=width / height, nearVal=1.0, farVal=4 * distance,
+                                             physicsClientId=c)
         with _quiet_c_output():
             _, _, rgba, _, _ = pb.getCameraImage(width, height, view, proj, renderer=pb.ER_TINY_RENDERER,
                                                  physicsClientId=c)
@@ -562,7 +579,7 @@ class ReacherEnv:
         low, high = self._shoulders.min(axis=0), self._shoulders.max(axis=0)
         half = (high - low) / 2 + ARM_SPACING / 2
         floor = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[half[0], half[1], 0.1],
-                                     rgbaColor=[0.93, 0.93, 0.9, 1], physicsClientId=c)
+                                     rgbaColor=[0.62, 0.66, 0.7, 1], physicsClientId=c)
         pb.createMultiBody(baseMass=0, baseVisualShapeIndex=floor, physicsClientId=c,
                            basePosition=[*((low + high) / 2)[:2], -UPPER_LENGTH - FOREARM_LENGTH - 3])
 
@@ -981,20 +998,24 @@ class NStepReturns:
         for k, (_, _, reward, done) in enumerate(self._recent):
             returns += alive * self.gamma**k * reward
             alive &= ~done
-        return first_obs, first_actions, returns, next_obs, ~alive, self.gamma**self.n
+        return first_obs, first_actions, returns, next_obs, ~alive, np.full(len(returns), self.gamma**self.n)
 
 
 def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
     """Run an exercise's checks in order; each returns None when right, else what is wrong.
 
     Raises AssertionError on the first wrong answer, saying in words what is wrong; prints one
-    line when everything is right.
+    line when everything is right. A blank left by `python reacher_lib.py exercises` (its
+    `raise NotImplementedError`) is "not written yet", not a traceback from inside the check.
     """
     for what, check in checks:
         try:
             problem = check()
         except AssertionError:
             raise
+        except NotImplementedError as exc:
+            raise AssertionError(f"{name}: not written yet: {exc or 'replace raise NotImplementedError by your code'}"
+                                 ) from None
         except Exception as exc:  # the learner's code crashed: say where, in their words
             problem = f"it raised {type(exc).__name__}: {exc}"
         if problem:
@@ -1011,7 +1032,7 @@ def check_replay_buffer(buffer_class: type) -> None:
     """
     def filled(capacity: int, count: int, seed: int = 0):
         buffer = buffer_class(capacity, 3, 2, seed)
-        for start in range(0, count, 20):
+        for start in range(1, count + 1, 20):  # transition k holds k in every field, from 1: an empty row reads 0
             ids = np.arange(start, start + 20, dtype=np.float32)
             buffer.add(np.repeat(ids[:, None], 3, 1), np.repeat(ids[:, None], 2, 1), ids,
                        np.repeat(ids[:, None], 3, 1) + 0.5, np.zeros(20), np.full(20, 0.99))
@@ -1030,11 +1051,21 @@ def check_replay_buffer(buffer_class: type) -> None:
         seen = set()
         for _ in range(20):
             seen.update(np.asarray(buffer.sample(50).rewards).astype(int).tolist())
-        if min(seen) < 30:
-            return (f"transition {min(seen)} was sampled, but only the newest 50 (30 to 79) should be left:"
+        if min(seen) < 31:
+            return (f"transition {min(seen)} was sampled, but only the newest 50 (31 to 80) should be left:"
                     " a full buffer must overwrite its oldest entries")
         if len(seen) < 40:
             return f"sampling 1000 times from 50 stored transitions found only {len(seen)} different ones"
+        return None
+
+    def filling() -> str | None:
+        buffer = filled(100, 40)
+        rewards = np.concatenate([np.asarray(buffer.sample(40).rewards) for _ in range(50)])
+        if (rewards == 0).any():
+            return ("a buffer holding 40 of its 100 rows sampled an empty row: while it fills, draw rows"
+                    " only from the len() rows that hold transitions, not from the whole capacity")
+        if len(set(rewards.astype(int).tolist())) < 35:
+            return "sampling 2000 times from 40 stored transitions missed some: draw uniformly from all of them"
         return None
 
     def batch_shape() -> str | None:
@@ -1063,9 +1094,9 @@ def check_replay_buffer(buffer_class: type) -> None:
             return "two buffers with the same seed sampled differently: draw from np.random.default_rng(seed)"
         return None
 
-    _exercise("check_replay_buffer", [("counting", counts), ("wrapping around", wraps),
-                                      ("the sampled batch", batch_shape), ("sampling too many", too_many),
-                                      ("seeding", seeded)])
+    _exercise("check_replay_buffer", [("counting", counts), ("sampling while it fills", filling),
+                                      ("wrapping around", wraps), ("the sampled batch", batch_shape),
+                                      ("sampling too many", too_many), ("seeding", seeded)])
 
 
 # ---------------------------------------------------------------------------
@@ -1099,7 +1130,7 @@ class OUNoise:
                  seed: int | None = None) -> None:
         self.shape = tuple(shape)
         self.mu, self.theta, self.sigma = float(mu), _check_theta(theta, "theta"), _check_sigma(sigma, "sigma")
-        self._rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(seed)
         self.reset()
 
     def reset(self) -> None:
@@ -1109,7 +1140,17 @@ class OUNoise:
     def sample(self) -> np.ndarray:
         """One step of every process; returns a copy of the new state, `shape`."""
         # Gaussian increments: the course code's uniform [0, 1) draws made the noise drift positive.
-        self.state += self.theta * (self.mu - self.state) + self.sigma * self._rng.standard_normal(self.shape)
+        self.state += self.theta * (self.mu - self.state) + self.sigma * self.rng.standard_normal(self.shape)
+        return self.state.copy()
+
+
+class CourseOUNoise(OUNoise):
+    """The course code's OU noise, kept to show its defect: increments drawn uniform in [0, 1)
+    (`random.random()`) instead of standard normal, so the process drifts to about +0.67 at the
+    defaults and pushes every arm one way. `DDPGConfig(noise="course")`; never use it to learn."""
+
+    def sample(self) -> np.ndarray:
+        self.state += self.theta * (self.mu - self.state) + self.sigma * self.rng.random(self.shape)
         return self.state.copy()
 
 
@@ -1118,13 +1159,13 @@ class GaussianNoise:
 
     def __init__(self, shape: tuple[int, ...], sigma: float = NOISE_SIGMA, seed: int | None = None) -> None:
         self.shape, self.sigma = tuple(shape), _check_sigma(sigma, "sigma")
-        self._rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(seed)
 
     def reset(self) -> None:
         """Nothing to reset: the samples carry no memory."""
 
     def sample(self) -> np.ndarray:
-        return self.sigma * self._rng.standard_normal(self.shape)
+        return self.sigma * self.rng.standard_normal(self.shape)
 
 
 def check_ou_step(ou_step: Callable) -> None:
@@ -1167,8 +1208,29 @@ def check_ou_step(ou_step: Callable) -> None:
             return "different arms or actions move together: draw an independent number for every entry"
         return None
 
+    def fresh() -> str | None:
+        rng, state = np.random.default_rng(3), np.zeros((20, 4))
+        first, second = (np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.2, rng)) for _ in range(2))
+        if np.array_equal(first, second):
+            return ("two calls with one generator gave the same noise: draw new numbers from `rng` on every call"
+                    " (a generator made inside the step repeats the same numbers)")
+        return None
+
+    def from_rng() -> str | None:
+        state = np.linspace(-1, 1, 80).reshape(20, 4)
+        got = [np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.2, np.random.default_rng(5))) for _ in range(2)]
+        if not np.array_equal(got[0], got[1]):
+            return ("two calls with generators of the same seed gave different noise: draw from the `rng`"
+                    " you are given (np.random's global functions ignore it)")
+        want = state + 0.15 * (0.0 - state) + 0.2 * np.random.default_rng(5).standard_normal(state.shape)
+        if not np.allclose(got[0], want):
+            return ("the noise does not come from the `rng` you are given: draw it as"
+                    " rng.standard_normal(state.shape), once per entry")
+        return None
+
     _exercise("check_ou_step", [("the pull toward mu", pull), ("a mu other than 0", toward_mu),
-                                ("the noise", statistics)])
+                                ("fresh noise every step", fresh), ("the noise", statistics),
+                                ("drawing from rng", from_rng)])
 
 
 # ---------------------------------------------------------------------------
@@ -1277,35 +1339,57 @@ def td_target(rewards: torch.Tensor, next_q: torch.Tensor, terminated: torch.Ten
 
 
 def check_td_target(fn: Callable) -> None:
-    """Check a learner's `fn(rewards, next_q, terminated, gamma) -> target`, the one-step TD target
-    y = r + gamma * (1 - terminated) * next_q, against that formula written out here (not against
-    `td_target`, so that an edit of the library cannot change the answer). Raises AssertionError
-    saying what is wrong.
-    """
-    r, q = torch.tensor([1.0, 0.5, 0.0, 2.0]), torch.tensor([10.0, -4.0, 3.0, 1.0])
+    """Check a learner's n-step TD target `fn(rewards, terminated, next_q, gamma) -> y`.
 
-    def case(terminated: list[float], gamma: float, meaning: str) -> Callable[[], str | None]:
+    rewards and terminated are (B, n) tensors: the n rewards of each transition's window and
+    whether each of its steps ended the episode; next_q (B,) is the target networks' value of the
+    state n steps on. y (B,) = sum over k of gamma^k r_k, counting rewards up to and including the
+    first terminal step, plus gamma^n next_q if no step of the window was terminal. With n = 1 it
+    is the one-step target r + gamma (1 - terminated) next_q. The checker writes the formula out
+    itself, so that an edit of the library cannot change what a learner is graded against.
+    Raises AssertionError saying what is wrong.
+    """
+    def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None):
+        alive, y = torch.ones(len(q)), torch.zeros(len(q))
+        for k in range(r.shape[1]):
+            y = y + (alive if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
+            alive = alive * (1.0 - done[:, k])
+        return y + (alive if stop_bootstrap else 1.0) * (gamma ** r.shape[1] if bootstrap is None else bootstrap) * q
+
+    mistakes = [
+        (dict(stop_bootstrap=False), "a window that reaches a terminal state must not bootstrap: multiply"
+                                     " gamma^n next_q by 1 only if no step of it was terminal"),
+        (dict(stop_rewards=False), "rewards after an episode's terminal step belong to the next episode:"
+                                   " stop adding rewards after the first terminal step"),
+        (dict(discount_rewards=False), "reward k of the window is worth gamma^k r_k: discount each reward"),
+        ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
+    ]
+
+    def case(r: list, done: list, gamma: float, meaning: str) -> Callable[[], str | None]:
         def check() -> str | None:
-            done = torch.tensor(terminated)
-            got = torch.as_tensor(fn(r.clone(), q.clone(), done.clone(), gamma), dtype=torch.float32)
-            want = r + gamma * (1 - done) * q
+            rewards, terminated = torch.tensor(r), torch.tensor(done)
+            q = torch.tensor([10.0, -4.0, 3.0, 1.0])
+            got = torch.as_tensor(fn(rewards.clone(), terminated.clone(), q.clone(), gamma), dtype=torch.float32)
             if tuple(got.shape) != (4,):
-                return f"the target should have shape (4,) like the rewards, got {tuple(got.shape)}"
+                return f"{meaning}: y should have shape (4,), one target per transition, got {tuple(got.shape)}"
+            want = target(rewards, terminated, q, gamma)
             if torch.allclose(got, want):
                 return None
-            if torch.allclose(got, r + gamma * q):
-                return f"{meaning}: a terminated transition must not bootstrap: its target is the reward alone"
-            if torch.allclose(got, r + gamma * done * q):
-                return f"{meaning}: bootstrapping is switched the wrong way: multiply by (1 - terminated)"
-            if torch.allclose(got, r + (1 - done) * q):
-                return f"{meaning}: the next value must be discounted by gamma"
+            for change, message in mistakes:
+                change = dict(bootstrap=gamma) if change == "gamma" else change
+                if torch.allclose(got, target(rewards, terminated, q, gamma, **change)):
+                    return f"{meaning}: {message}"
             return f"{meaning}: expected {want.tolist()}, got {got.tolist()}"
         return check
 
+    one_step = [[1.0], [0.5], [0.0], [2.0]]
+    window = [[1.0, 0.5, 2.0], [0.0, 1.0, 1.0], [0.5, 0.5, 0.5], [2.0, 0.0, 1.0]]
     _exercise("check_td_target", [
-        ("no terminal states", case([0, 0, 0, 0], 0.9, "with nothing terminated")),
-        ("terminal states", case([1, 0, 1, 0], 0.9, "with transitions 0 and 2 terminated")),
-        ("another gamma", case([0, 1, 0, 0], 0.5, "with gamma 0.5")),
+        ("one step, nothing terminated", case(one_step, [[0.0]] * 4, 0.9, "n = 1, no terminal state")),
+        ("one step, terminal states", case(one_step, [[1.0], [0.0], [1.0], [0.0]], 0.9, "n = 1, transitions 0 and 2 terminal")),
+        ("three steps, nothing terminated", case(window, [[0.0] * 3] * 4, 0.9, "n = 3, no terminal state")),
+        ("three steps, terminal states", case(window, [[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 0]], 0.5,
+                                              "n = 3, gamma 0.5, terminal states inside the windows")),
     ])
 
 
@@ -1431,7 +1515,8 @@ class DDPGConfig:
     batch_norm: bool = False
     """Batch normalisation after the first layer of both networks (and every hidden layer of the actor)."""
     noise: str = "ou"
-    """Exploration noise: 'ou' (Ornstein-Uhlenbeck) or 'gaussian'."""
+    """Exploration noise: 'ou' (Ornstein-Uhlenbeck), 'gaussian', or 'course' (the course code's
+    drifting OU noise, `CourseOUNoise`: only to see what its defect does)."""
     noise_sigma: float = NOISE_SIGMA
     """Scale of the noise's Gaussian draws at the first episode."""
     noise_theta: float = OU_THETA
@@ -1464,6 +1549,12 @@ class DDPGConfig:
     """Largest size of that target noise."""
     policy_delay: int = 1
     """TD3's delayed policy updates: the actor and the targets learn once per this many critic updates."""
+    input_scaling: bool = True
+    """Divide the networks' inputs by the environment's `observation_scale` (`DDPGAgent.for_env`);
+    False feeds them raw (speeds of 50 next to quaternions of 1): only to see what scaling buys."""
+    truncation_as_terminal: bool = False
+    """True repeats the course code's mistake: a transition cut by the time limit is stored as
+    terminal, so the critic learns that the world ends at step 1000. Only to see what it costs."""
 
     def __post_init__(self) -> None:
         def check(field: str, expected: str, ok: Callable[[float], bool]) -> None:
@@ -1488,8 +1579,9 @@ class DDPGConfig:
             check("grad_clip", "None or > 0", lambda v: 0 < v < math.inf)
         for field in ("actor_hidden", "critic_hidden"):
             setattr(self, field, _check_layer_sizes(getattr(self, field), f"DDPGConfig.{field}"))
-        _check_choice(self.noise, "DDPGConfig.noise", ("ou", "gaussian"))
-        _check_choice(self.twin_critics, "DDPGConfig.twin_critics", (False, True))
+        _check_choice(self.noise, "DDPGConfig.noise", ("ou", "gaussian", "course"))
+        for field in ("twin_critics", "batch_norm", "input_scaling", "truncation_as_terminal"):
+            _check_choice(getattr(self, field), f"DDPGConfig.{field}", (False, True))
 
     def noise_scale(self, episode: int) -> float:
         """The noise's sigma in episode `episode` (counted from 0): decayed, down to its floor."""
@@ -1544,9 +1636,12 @@ class DDPGAgent:
         # experience, exploration and the generators they draw from
         self.buffer = ReplayBuffer(c.buffer_size, obs_size, action_size, seed=seeds["buffer"])
         self.n_step_returns = NStepReturns(c.n_step, c.gamma)
-        noise = OUNoise((num_arms, action_size), theta=c.noise_theta, sigma=c.noise_sigma, seed=seeds["noise"]) \
-            if c.noise == "ou" else GaussianNoise((num_arms, action_size), sigma=c.noise_sigma, seed=seeds["noise"])
-        self.noise = noise
+        shape = (num_arms, action_size)
+        if c.noise == "gaussian":
+            self.noise = GaussianNoise(shape, sigma=c.noise_sigma, seed=seeds["noise"])
+        else:
+            kind = CourseOUNoise if c.noise == "course" else OUNoise
+            self.noise = kind(shape, theta=c.noise_theta, sigma=c.noise_sigma, seed=seeds["noise"])
         self._warmup_rng = np.random.default_rng(seeds["warmup"])
         self._smoothing_rng = _generator(seeds["target_smoothing"])  # TD3's noise on the target's actions
         # counters and schedules
@@ -1585,10 +1680,13 @@ class DDPGAgent:
             actions = actions + self.noise.sample()
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
-    def step(self, obs, actions, rewards, next_obs, terminated) -> dict[str, float] | None:
+    def step(self, obs, actions, rewards, next_obs, terminated, truncated=None) -> dict[str, float] | None:
         """Store the arms' transitions (as n-step ones, `NStepReturns`); learn when the schedule
-        says. Returns the last update's losses, if there was one."""
+        says. Returns the last update's losses, if there was one. `truncated` matters only with
+        `truncation_as_terminal` (the course's mistake, for comparison)."""
         c = self.config
+        if c.truncation_as_terminal and truncated is not None:
+            terminated = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
         transition = self.n_step_returns.push(obs, actions, rewards, next_obs, terminated)
         if transition is not None:
             self.buffer.add(*transition)
@@ -1734,9 +1832,11 @@ class DDPGAgent:
 
     @classmethod
     def for_env(cls, env: ReacherEnv, config: DDPGConfig | None = None, seed: int | None = None) -> "DDPGAgent":
-        """An agent sized for `env`, its inputs scaled by the environment's `observation_scale`."""
+        """An agent sized for `env`, its inputs scaled by the environment's `observation_scale`
+        (unless `config.input_scaling` is False)."""
+        config = DDPGConfig() if config is None else config
         return cls(env.observation_size, env.action_size, env.num_arms, config, seed=seed,
-                   obs_scale=env.observation_scale)
+                   obs_scale=env.observation_scale if config.input_scaling else None)
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, seed: int | None = None) -> "DDPGAgent":
@@ -1782,6 +1882,166 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
     if not isinstance(state, dict) or "format" not in state:
         raise ValueError(f"{path} is not a reacher_lib checkpoint")
     return state
+
+
+# -- exercises: the two losses ------------------------------------------------------------------
+
+
+def _loss_exercise_agent() -> tuple[DDPGAgent, Batch]:
+    """A small agent whose target networks differ from its networks, and a batch of 64 transitions
+    with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
+    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, warmup_steps=0)
+    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
+                      obs_scale=OBSERVATION_SCALE)
+    other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,
+                      obs_scale=OBSERVATION_SCALE)
+    hard_update(other.actor_local, agent.actor_target)  # targets that visibly differ from the networks
+    hard_update(other.critics[0], agent.critic_targets[0])
+    with torch.no_grad():  # and outputs of a trained network's size: a new one's last layer keeps them near 0
+        for network in (agent.actor_local, agent.actor_target, agent.critics[0], agent.critic_targets[0]):
+            network.out.weight.mul_(200.0)
+            network.out.bias.mul_(200.0)
+    rng = np.random.default_rng(0)
+    size = (64, ReacherEnv.observation_size)
+    batch = Batch(torch.as_tensor(rng.normal(size=size) * OBSERVATION_SCALE, dtype=torch.float32),
+                  torch.as_tensor(rng.uniform(-1, 1, (64, ReacherEnv.action_size)), dtype=torch.float32),
+                  torch.as_tensor(rng.choice([0.0, 0.04, 0.1], 64), dtype=torch.float32),
+                  torch.as_tensor(rng.normal(size=size) * OBSERVATION_SCALE, dtype=torch.float32),
+                  torch.as_tensor(rng.random(64) < 0.25, dtype=torch.float32),
+                  torch.as_tensor(np.where(rng.random(64) < 0.5, config.gamma**3, config.gamma), dtype=torch.float32))
+    return agent, batch
+
+
+def _matching(got: float, want: float, mistakes: list[tuple[float, str]]) -> str | None:
+    """None if `got` is `want`; else the message of the first mistake whose value it is."""
+    if math.isclose(got, want, rel_tol=1e-4, abs_tol=1e-9):
+        return None
+    for wrong, message in mistakes:
+        if math.isclose(got, wrong, rel_tol=1e-4, abs_tol=1e-9):
+            return message
+    return f"expected {want:.6g} on the checker's batch, got {got:.6g}"
+
+
+def _parameters_changed(modules: list[nn.Module], before: list[torch.Tensor]) -> bool:
+    return any(not torch.equal(p, b) for p, b in zip([p for m in modules for p in m.parameters()], before))
+
+
+def _snapshot(modules: list[nn.Module]) -> list[torch.Tensor]:
+    return [p.detach().clone() for m in modules for p in m.parameters()]
+
+
+def check_critic_loss(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch) -> loss`, the critic's loss, on a real batch.
+
+    loss = mean over the batch of (Q(s, a) - y)^2 with y = r + discount * (1 - terminated) *
+    Q'(s', mu'(s')) from the target networks (`agent.critic_targets[0]`, `agent.actor_target`),
+    without gradient, and each transition's own discount (`batch.discounts`). The reference is
+    written out here, not taken from `DDPGAgent.critic_loss`. Raises AssertionError saying what is wrong.
+    """
+    agent, batch = _loss_exercise_agent()
+    critic, target_critic, actor, target_actor = agent.critics[0], agent.critic_targets[0], agent.actor_local, agent.actor_target
+    obs, actions, rewards, next_obs, terminated, discounts = batch
+
+    def loss_with(critic_next, actor_next, discount, done=terminated, mean=True) -> float:
+        with torch.no_grad():
+            y = rewards + discount * (1 - done) * critic_next(next_obs, actor_next(next_obs)).squeeze(1)
+            error = (critic(obs, actions).squeeze(1) - y) ** 2
+            return float(error.mean() if mean else error.sum())
+
+    gamma, n = agent.config.gamma, agent.config.n_step
+    mistakes = [
+        (loss_with(critic, actor, discounts), "y must come from the target networks (agent.critic_targets[0] and"
+                                              " agent.actor_target), which change slowly, not from the networks being trained"),
+        (loss_with(target_critic, actor, discounts), "the next action in y is the target actor's: agent.actor_target(batch.next_obs)"),
+        (loss_with(target_critic, target_actor, discounts, done=torch.zeros_like(terminated)),
+         "a terminal transition must not bootstrap: multiply the next value by (1 - batch.terminated)"),
+        (loss_with(target_critic, target_actor, discounts, done=1 - terminated),
+         "bootstrapping is switched the wrong way: multiply by (1 - batch.terminated)"),
+        (loss_with(target_critic, target_actor, gamma), "use each transition's own discount, batch.discounts (gamma**3"
+                                                        " for a 3-step transition), not gamma"),
+        (loss_with(target_critic, target_actor, gamma**n), "use each transition's own discount, batch.discounts, not"
+                                                           " gamma ** n_step for all"),
+        (loss_with(target_critic, target_actor, discounts, mean=False), "average the squared errors over the batch (mean, not sum)"),
+    ]
+    want = loss_with(target_critic, target_actor, discounts)
+    networks = [critic, target_critic, actor, target_actor]
+
+    def value() -> str | None:
+        before = _snapshot(networks)
+        loss = fn(agent, batch)
+        if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+            return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}" \
+                   + (f" of shape {tuple(loss.shape)}" if isinstance(loss, torch.Tensor) else "")
+        if _parameters_changed(networks, before):
+            return "computing the loss changed the networks' weights: return the loss, `learn` does the optimiser's step"
+        return _matching(float(loss.detach()), want, mistakes)
+
+    def gradients() -> str | None:
+        for m in networks:
+            m.zero_grad(set_to_none=True)
+        fn(agent, batch).backward()
+        if any(p.grad is not None for m in (target_critic, target_actor) for p in m.parameters()):
+            return ("the loss sends gradients into the target networks: compute y inside `with torch.no_grad():`"
+                    " (or .detach() it), the target is a fixed label")
+        if any(p.grad is None for p in critic.parameters()):
+            return "the loss must train the critic: compute Q(s, a) with agent.critics[0](batch.obs, batch.actions)"
+        for m in networks:
+            m.zero_grad(set_to_none=True)
+        return None
+
+    _exercise("check_critic_loss", [("the loss on a real batch", value), ("where the gradients go", gradients)])
+
+
+def check_actor_loss(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch) -> loss`, the actor's loss, on a real batch.
+
+    loss = -mean over the batch of Q(s, mu(s)), the critic (`agent.critics[0]`) valuing the actor's
+    (`agent.actor_local`) own actions: minimising it climbs the deterministic policy gradient. The
+    reference is written out here. Raises AssertionError saying what is wrong.
+    """
+    agent, batch = _loss_exercise_agent()
+    critic, target_critic, actor, target_actor = agent.critics[0], agent.critic_targets[0], agent.actor_local, agent.actor_target
+
+    def q_of(q_net, policy, sign=-1.0, mean=True) -> float:
+        with torch.no_grad():
+            q = q_net(batch.obs, policy(batch.obs)).squeeze(1)
+            return float(sign * (q.mean() if mean else q.sum()))
+
+    want = q_of(critic, actor)
+    with torch.no_grad():
+        with_batch_actions = float(-critic(batch.obs, batch.actions).mean())
+    mistakes = [
+        (q_of(critic, actor, sign=1.0), "the sign: the actor should maximise Q, so its loss is -Q(s, mu(s))"),
+        (with_batch_actions, "value the actor's own actions, agent.actor_local(batch.obs), not the batch's stored actions"),
+        (q_of(target_critic, actor), "the actor learns from the critic being trained, agent.critics[0], not its target"),
+        (q_of(critic, target_actor), "the loss must be of the actor being trained, agent.actor_local, not its target"),
+        (q_of(critic, actor, mean=False), "average over the batch (mean, not sum)"),
+    ]
+    networks = [critic, target_critic, actor, target_actor]
+
+    def value() -> str | None:
+        before = _snapshot(networks)
+        for m in networks:
+            m.zero_grad(set_to_none=True)
+        loss = fn(agent, batch)
+        if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+            return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}"
+        if _parameters_changed([critic, target_critic], before[:2 * len(list(critic.parameters()))]):
+            return ("the critic's weights changed while computing the actor's loss: an optimiser was stepped"
+                    " on it. Return the loss; `learn` steps the actor's optimiser alone")
+        if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
+            return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
+                    " loss and let `learn` take gradients for the actor's weights only")
+        return _matching(float(loss.detach()), want, mistakes)
+
+    def gradients() -> str | None:
+        loss = fn(agent, batch)
+        grads = torch.autograd.grad(loss, list(actor.parameters()), allow_unused=True)
+        if any(g is None for g in grads):
+            return "the loss must depend on the actor's weights: compute actions with agent.actor_local(batch.obs)"
+        return None
+
+    _exercise("check_actor_loss", [("the loss on a real batch", value), ("the actor's gradient", gradients)])
 
 
 # ---------------------------------------------------------------------------
@@ -1922,7 +2182,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
             agent.reset()
             arm_scores = np.zeros(env.num_arms)
             for step in rollout(env, agent.act):
-                losses = agent.step(*step[:5])
+                losses = agent.step(*step)
                 if losses is not None and not all(math.isfinite(v) for v in losses.values()):
                     kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
                     raise RuntimeError(f"a loss became {losses} in episode {tracker.episodes + 1}: training"
@@ -1943,6 +2203,50 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
         bar.close()
     save()
     return history()
+
+
+def check_capstone(agent: DDPGAgent, scores) -> None:
+    """Check the capstone: `agent` trained with your own replay buffer, noise, critic and actor
+    losses and soft update, and `scores`, its episode scores (mean over arms) in order.
+
+    It checks that the pieces are yours, that no transition was stored as terminal (the Reacher
+    never ends early: a terminal one is the time limit mistaken for the end of the world), and
+    that the agent learned: its last episodes score well above its first and above random
+    actions' 0.7. Raises AssertionError saying what is wrong.
+    """
+    scores = [float(v) for v in scores]
+
+    def yours() -> str | None:
+        for what, mine, library in (("buffer", type(agent.buffer), ReplayBuffer), ("noise", type(agent.noise), OUNoise)):
+            if mine is library:
+                return f"agent.{what} is still the library's {library.__name__}: set it to your own"
+        for method in ("critic_loss", "actor_loss", "update_targets"):
+            if getattr(type(agent), method) is getattr(DDPGAgent, method):
+                return f"{type(agent).__name__}.{method} is still the library's: override it with yours"
+        return None
+
+    def never_terminal() -> str | None:
+        stored = np.asarray(agent.buffer.terminated)[:len(agent.buffer)]
+        if len(stored) == 0:
+            return "the buffer is empty: no episode ran, or it never called agent.step (not written yet?)"
+        if stored.any():
+            return (f"{int(stored.sum())} transitions were stored as terminal, but no Reacher episode ends early:"
+                    " pass `terminated` to agent.step, not `terminated | truncated` (nor the course's `dones`)")
+        return None
+
+    def learned() -> str | None:
+        if not scores:
+            return "no episode scores: the episodes did not run (is run_episode not written yet?)"
+        if len(scores) < 6:
+            return f"train at least 6 episodes, got {len(scores)}"
+        first, last = np.mean(scores[:2]), np.mean(scores[-2:])
+        if not (last > 1.5 and last > 1.5 * first):
+            return (f"the last two episodes scored {last:.2f} on average, the first two {first:.2f}: it did not"
+                    " learn yet. Check each piece with its checker again")
+        return None
+
+    _exercise("check_capstone", [("the pieces are yours", yours), ("no terminal transitions", never_terminal),
+                                 ("it learned", learned)])
 
 
 # -- a training run's checkpoint: the agent's, with the run's scores and totals --------------------
@@ -2002,7 +2306,7 @@ def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLV
 
 
 def record_episode(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
-                   steps: int | None = None, every: int = 5, width: int = 480, height: int = 360) -> dict:
+                   steps: int | None = None, every: int = 5, width: int = 640, height: int = 480) -> dict:
     """Run one episode (or its first `steps`); return rendered frames (one each `every` steps)
     and, per step, hand and goal positions relative to their shoulders, each (steps, num_arms, 3)."""
     every = _check_positive_int(every, "every")
@@ -2042,18 +2346,24 @@ def save_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: int = 12) -
     plt.close(fig)
 
 
-def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), ax=None):
-    """Top view of the hands' paths against their goals' circles, for a few arms."""
-    ax = ax or plt.figure(figsize=(5, 5)).gca()
-    for arm in arms:
-        line, = ax.plot(recording["goal"][:, arm, 0], recording["goal"][:, arm, 1], ls="--", lw=1)
-        ax.plot(recording["hand"][:, arm, 0], recording["hand"][:, arm, 1], color=line.get_color(), lw=1.5,
-                label=f"arm {arm}: hand (solid), goal (dashed)")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x relative to the shoulder")
-    ax.set_ylabel("y")
-    ax.legend(fontsize=8, loc="upper right")
-    return ax
+def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), axes=None):
+    """Top views of the hands' paths against their goals' paths, one panel per arm (every goal
+    circles its own shoulder on the same radius-8 ring, so on one panel they would lie on each
+    other). Returns the axes."""
+    if axes is None:
+        _, axes = plt.subplots(1, len(arms), figsize=(3.6 * len(arms), 3.8), squeeze=False)
+        axes = axes[0]
+    for ax, arm in zip(axes, arms):
+        ax.plot(recording["goal"][:, arm, 0], recording["goal"][:, arm, 1], color="tab:red", ls="--", lw=1,
+                label="goal")
+        ax.plot(recording["hand"][:, arm, 0], recording["hand"][:, arm, 1], color="tab:blue", lw=1.5, label="hand")
+        ax.plot(*recording["hand"][0, arm, :2], "o", color="tab:blue", ms=4)  # where the hand starts
+        ax.set_aspect("equal")
+        ax.set_title(f"arm {arm}")
+        ax.set_xlabel("x relative to the shoulder")
+    axes[0].set_ylabel("y")
+    axes[0].legend(fontsize=8, loc="upper right")
+    return axes
 
 
 # ---------------------------------------------------------------------------
@@ -2369,7 +2679,7 @@ def _timed_steps(env: ReacherEnv, agent: DDPGAgent, steps: int) -> dict[str, flo
     while steps > 0:
         agent.reset()
         for step in rollout(env, timed_act, steps=min(steps, env.max_steps)):
-            agent.step(*step[:5])
+            agent.step(*step)
             steps -= 1
     seconds["physics"] = env.step_seconds - physics
     seconds["learn"] = agent.learn_seconds - learn
@@ -2467,7 +2777,71 @@ def plot_scaling(rows: list[dict], ax=None):
 
 
 # ---------------------------------------------------------------------------
-# 11. The command line
+# 11. Exercises for learners: the notebooks with their solutions taken out
+# ---------------------------------------------------------------------------
+
+#: nbgrader's markers around each solution in the shipped notebooks (a teacher's nbgrader takes them as they are)
+SOLUTION_MARKERS = ("### BEGIN SOLUTION", "### END SOLUTION")
+NOTEBOOKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "notebooks")
+
+
+def blank_solutions(source: str) -> str:
+    """`source` with each solution between SOLUTION_MARKERS replaced by a `raise NotImplementedError`
+    that says what to write: the comment line just above the solution's first marker, if any."""
+    begin, end = SOLUTION_MARKERS
+    lines, out, inside = source.split("\n"), [], False
+    for number, line in enumerate(lines, 1):
+        if line.strip() == begin:
+            if inside:
+                raise ValueError(f"line {number}: {begin} inside a solution")
+            inside = True
+            above = out[-1].strip() if out else ""
+            hint = above.lstrip("# ").rstrip() if above.startswith("#") else "this part"
+            indent = line[:len(line) - len(line.lstrip())]
+            out.append(f"{indent}raise NotImplementedError({('not written yet: ' + hint)!r})")
+        elif line.strip() == end:
+            if not inside:
+                raise ValueError(f"line {number}: {end} without {begin}")
+            inside = False
+        elif not inside:
+            out.append(line)
+    if inside:
+        raise ValueError(f"a solution has {begin} but no {end}")
+    return "\n".join(out)
+
+
+def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEBOOKS) -> list[str]:
+    """Write the learner's version of every notebook in `notebooks` that holds solutions into
+    `out`: solutions blanked (`blank_solutions`), outputs cleared, and the notebook pointed at
+    this reacher_lib.py wherever `out` is. Returns the paths written."""
+    os.makedirs(out, exist_ok=True)
+    here, written = os.path.dirname(os.path.abspath(__file__)), []
+    for name in sorted(os.listdir(notebooks)):
+        if not name.endswith(".ipynb"):
+            continue
+        with open(os.path.join(notebooks, name)) as f:
+            notebook = json.load(f)
+        cells = notebook["cells"]
+        if not any(SOLUTION_MARKERS[0] in "".join(cell["source"]) for cell in cells if cell["cell_type"] == "code"):
+            continue
+        for cell in cells:
+            if cell["cell_type"] != "code":
+                continue
+            source = blank_solutions("".join(cell["source"])).replace(
+                'sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
+                f"sys.path.insert(0, {here!r})  # where reacher_lib.py lives")
+            cell["source"] = source.splitlines(keepends=True)
+            cell["outputs"], cell["execution_count"] = [], None
+        path = os.path.join(out, name)
+        with open(path, "w") as f:
+            json.dump(notebook, f, indent=1, ensure_ascii=False)
+            f.write("\n")
+        written.append(path)
+    return written
+
+
+# ---------------------------------------------------------------------------
+# 12. The command line
 # ---------------------------------------------------------------------------
 
 
@@ -2488,7 +2862,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
         try:
             config = DDPGAgent.from_checkpoint(checkpoint).config
         except (OSError, ValueError) as exc:
-            sys.exit(f"reacher_lib.py: train --resume: {out}/checkpoint.pt is not a training run to resume: {exc}")
+            sys.exit(f"reacher_lib.py: train --resume: nothing to resume: {exc}")
     _make_writable_folder(out, "train")
     with ReacherEnv(seed=args.seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=args.seed)
@@ -2618,6 +2992,15 @@ def _cmd_bench(args: argparse.Namespace) -> None:
         print(f"plot: {args.plot}")
 
 
+def _cmd_exercises(args: argparse.Namespace) -> None:
+    _make_writable_folder(args.out, "exercises")
+    paths = write_exercises(args.out)
+    print(f"wrote {len(paths)} notebooks with their solutions taken out to {args.out}/:")
+    for path in paths:
+        print(f"  {os.path.basename(path)}")
+    print(f"open them with `jupyter lab {args.out}`; each checker tells you what is right and what is not")
+
+
 def _config_setting(text: str) -> tuple[str, object]:
     """FIELD=VALUE for `train --set`: the value read as a Python literal (1, 0.5, None, (64, 64)), else text."""
     field, sep, value = text.partition("=")
@@ -2682,6 +3065,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"arm counts for the scaling table (default {' '.join(map(str, SCALING_ARMS))})")
     bench.add_argument("--plot", help="save the scaling plot to this PNG file")
     bench.set_defaults(run=_cmd_bench)
+    exercises = commands.add_parser("exercises", help="write the notebooks with their solutions taken out, to do yourself")
+    exercises.add_argument("--out", default="exercises", help="the folder to write them to (default: exercises)")
+    exercises.set_defaults(run=_cmd_exercises)
     return parser
 
 

@@ -378,7 +378,7 @@ def test_n_step_returns_alone_give_the_transition_begun_n_steps_ago():
     obs, actions, ret, next_obs, terminated, discount = returns.push(
         np.ones((1, 3)), np.ones((1, 1)), [2.0], np.full((1, 3), 2.0), [False])
     assert obs[0, 0] == 0.0 and next_obs[0, 0] == 2.0 and ret[0] == pytest.approx(1 + 0.9 * 2)
-    assert not terminated[0] and discount == pytest.approx(0.81)
+    assert not terminated[0] and discount.tolist() == pytest.approx([0.81])
     returns.reset()
     assert returns.push(np.zeros((1, 3)), np.zeros((1, 1)), [1.0], np.ones((1, 3)), [False]) is None
     with pytest.raises(ValueError, match="gamma must be in \\[0, 1\\]"):

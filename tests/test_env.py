@@ -203,6 +203,22 @@ def test_render_is_an_rgb_picture_showing_the_goals_red_until_a_hand_is_in(env):
     assert ((r > g + 60) & (r > b + 60)).sum() > 20  # goal spheres are red while no hand is in them
     assert ((g > r + 60) & (g > b + 60)).sum() == 0
     assert (image < 250).any(axis=2).mean() > 0.01  # and there is more than white background
+    assert env.render(160, 120, arm=None).shape == (120, 160, 3)  # all the arms alone
+    with pytest.raises(ValueError, match="arm must be None or an arm's number from 0 to 19"):
+        env.render(arm=20)
+
+
+def test_render_frames_one_arm_large_with_all_of_them_small_in_a_corner(env):
+    env.reset(seed=9)
+    image = env.render()
+    assert image.shape == (480, 640, 3)
+    inset = image[4:4 + 160 + 2, 640 - 213 - 4 - 2:640 - 4]  # a third of each side, 4 pixels in
+    assert (inset[0] == 40).all() and (inset[:, 0] == 40).all()  # the overview's frame
+    def orange(picture):  # the share of the pixels that show a segment
+        r, g, b = (picture[..., i].astype(int) for i in range(3))
+        return ((r > 120) & (r > g + 40) & (g > b + 30)).mean()
+
+    assert orange(image) > 0.01 and orange(image) > 4 * orange(env.render(arm=None))  # the framed arm is large
 
 
 def test_nothing_from_pybullets_c_code_reaches_the_output():

@@ -43,15 +43,32 @@ class OversamplingBuffer(rl.ReplayBuffer):
                           (self.obs, self.actions, self.rewards, self.next_obs, self.terminated, self.discounts)))
 
 
+class NoRefusalBuffer(rl.ReplayBuffer):
+    """Wrong: samples more than it holds without a word."""
+
+    def sample(self, batch_size):
+        index = self._rng.integers(0, len(self), batch_size)
+        return rl.Batch(*(torch.from_numpy(getattr(self, name)[index]) for name in rl.Batch._fields))
+
+
+class BlankBuffer(rl.ReplayBuffer):
+    """A blank of `python reacher_lib.py exercises`."""
+
+    def add(self, *transition):
+        raise NotImplementedError("not written yet: write the arms' rows")
+
+
 def test_replay_buffer_checker_passes_the_reference(capsys):
     rl.check_replay_buffer(rl.ReplayBuffer)
-    assert "all 5 checks passed" in capsys.readouterr().out
+    assert "all 6 checks passed" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("wrong, reason", [(NoWrapBuffer, "overwrite its oldest"),
                                            (MixedRowsBuffer, "different transitions"),
                                            (UnseededBuffer, "same seed"),
-                                           (OversamplingBuffer, "should raise ValueError")])
+                                           (OversamplingBuffer, "sampled an empty row.*not from the whole capacity"),
+                                           (NoRefusalBuffer, "should raise ValueError"),
+                                           (BlankBuffer, "not written yet: .*write the arms' rows")])
 def test_replay_buffer_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
         rl.check_replay_buffer(wrong)
@@ -66,7 +83,16 @@ def right_ou_step(state, mu, theta, sigma, rng):
 
 def test_ou_checker_passes_a_right_answer(capsys):
     rl.check_ou_step(right_ou_step)
-    assert "all 3 checks passed" in capsys.readouterr().out
+    rl.check_ou_step(lambda x, mu, th, s, rng: x + th * (mu - x) + rng.normal(0.0, s, np.shape(x)))  # the same draws
+    assert capsys.readouterr().out.count("all 5 checks passed") == 2
+
+
+def ignores_its_rng(state, mu, theta, sigma, rng):
+    return state + theta * (mu - state) + sigma * np.random.standard_normal(np.shape(state))
+
+
+def own_fixed_generator(state, mu, theta, sigma, rng):
+    return state + theta * (mu - state) + sigma * np.random.default_rng(0).standard_normal(np.shape(state))
 
 
 @pytest.mark.parametrize("wrong, reason", [
@@ -75,29 +101,219 @@ def test_ou_checker_passes_a_right_answer(capsys):
     (lambda x, mu, th, s, rng: x + th * (x - mu) + s * rng.standard_normal(np.shape(x)), "sigma = 0"),
     (lambda x, mu, th, s, rng: x - th * x + s * rng.standard_normal(np.shape(x)), "mu = 2"),
     (lambda x, mu, th, s, rng: x + th * (mu - x) + rng.standard_normal(np.shape(x)), "scaled by sigma"),
+    (ignores_its_rng, "same seed gave different noise"),
+    (own_fixed_generator, "gave the same noise"),
+    (lambda x, mu, th, s, rng: x + th * (mu - x) + s * rng.standard_normal(x.shape[::-1]).T,
+     "does not come from the `rng` you are given"),
 ])
 def test_ou_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
         rl.check_ou_step(wrong)
 
 
-# -- TD target ---------------------------------------------------------------------------------
+# -- the n-step TD target -----------------------------------------------------------------------
 
 
-def test_td_target_checker_passes_a_right_answer(capsys):
-    rl.check_td_target(lambda r, q, done, gamma: r + gamma * (1 - done) * q)
-    assert "all 3 checks passed" in capsys.readouterr().out
+def right_td_target(rewards, terminated, next_q, gamma):
+    alive, y = torch.ones(len(next_q)), torch.zeros(len(next_q))
+    for k in range(rewards.shape[1]):
+        y = y + alive * gamma**k * rewards[:, k]
+        alive = alive * (1 - terminated[:, k])
+    return y + alive * gamma ** rewards.shape[1] * next_q
+
+
+def vectorised_td_target(rewards, terminated, next_q, gamma):
+    n = rewards.shape[1]
+    alive_before = torch.cumprod(torch.cat([torch.ones(len(next_q), 1), 1 - terminated], dim=1), dim=1)
+    discounts = gamma ** torch.arange(n + 1, dtype=torch.float32)
+    return (alive_before[:, :n] * discounts[:n] * rewards).sum(dim=1) + alive_before[:, n] * discounts[n] * next_q
+
+
+def bootstraps_with_gamma(rewards, terminated, next_q, gamma):
+    y = right_td_target(rewards, terminated, torch.zeros_like(next_q), gamma)
+    return y + (1 - terminated).prod(dim=1) * gamma * next_q
+
+
+def bootstraps_through_the_end(rewards, terminated, next_q, gamma):
+    y = right_td_target(rewards, terminated, torch.zeros_like(next_q), gamma)
+    return y + gamma ** rewards.shape[1] * next_q
+
+
+def counts_rewards_after_the_end(rewards, terminated, next_q, gamma):
+    n = rewards.shape[1]
+    return (gamma ** torch.arange(n) * rewards).sum(dim=1) + (1 - terminated).prod(dim=1) * gamma**n * next_q
+
+
+def undiscounted_rewards(rewards, terminated, next_q, gamma):
+    y = right_td_target(rewards, terminated, next_q, 1.0)
+    return y - (1 - terminated).prod(dim=1) * next_q + (1 - terminated).prod(dim=1) * gamma ** rewards.shape[1] * next_q
+
+
+def test_td_target_checker_passes_right_answers(capsys):
+    rl.check_td_target(right_td_target)
+    rl.check_td_target(vectorised_td_target)
+    assert capsys.readouterr().out.count("all 4 checks passed") == 2
 
 
 @pytest.mark.parametrize("wrong, reason", [
-    (lambda r, q, done, gamma: r + gamma * q, "must not bootstrap"),
-    (lambda r, q, done, gamma: r + gamma * done * q, "wrong way"),
-    (lambda r, q, done, gamma: r + (1 - done) * q, "discounted by gamma"),
-    (lambda r, q, done, gamma: (r + gamma * (1 - done) * q)[:, None], "shape"),
+    (bootstraps_with_gamma, "gamma \\*\\* n, not gamma"),
+    (bootstraps_through_the_end, "must not bootstrap"),
+    (counts_rewards_after_the_end, "belong to the next episode"),
+    (undiscounted_rewards, "discount each reward"),
+    (lambda r, d, q, gamma: right_td_target(r, d, q, gamma)[:, None], "shape"),
+    (lambda r, d, q, gamma: (_ for _ in ()).throw(NotImplementedError("not written yet: the target")), "not written yet"),
 ])
 def test_td_target_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
         rl.check_td_target(wrong)
+
+
+def test_td_target_checker_agrees_with_the_library_on_n_step_transitions():
+    """The checker's answer and the agent's (NStepReturns, then td_target) are the same target."""
+    returns = rl.NStepReturns(3, 0.9)
+    rewards, done = [[1.0, 0.5], [2.0, 1.0], [0.5, 0.0]], [[False, False], [False, True], [False, False]]
+    for r, d in zip(rewards, done):
+        transition = returns.push(np.zeros((2, 1)), np.zeros((2, 1)), r, np.zeros((2, 1)), d)
+    _, _, ret, _, terminated, discount = transition
+    next_q = torch.tensor([3.0, -2.0])
+    library = rl.td_target(torch.tensor(ret), next_q, torch.tensor(terminated, dtype=torch.float64), torch.tensor(discount))
+    mine = right_td_target(torch.tensor(rewards).T, torch.tensor(done, dtype=torch.float32).T, next_q, 0.9)
+    torch.testing.assert_close(library.float(), mine)
+
+
+# -- the critic's and the actor's losses ----------------------------------------------------------
+
+
+def right_critic_loss(agent, batch):
+    with torch.no_grad():
+        next_q = agent.critic_targets[0](batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1)
+        y = batch.rewards + batch.discounts * (1 - batch.terminated) * next_q
+    return ((agent.critics[0](batch.obs, batch.actions).squeeze(1) - y) ** 2).mean()
+
+
+def critic_loss_with(target_critic="critic_targets", target_actor="actor_target", discount=None, detach=True,
+                     done=lambda d: d, reduce="mean", step=False):
+    def loss(agent, batch):
+        critic_next = getattr(agent, target_critic)[0]
+        actor_next = getattr(agent, target_actor)
+        with torch.set_grad_enabled(not detach):
+            next_q = critic_next(batch.next_obs, actor_next(batch.next_obs)).squeeze(1)
+            d = batch.discounts if discount is None else discount(agent)
+            y = batch.rewards + d * (1 - done(batch.terminated)) * next_q
+        error = (agent.critics[0](batch.obs, batch.actions).squeeze(1) - y) ** 2
+        value = error.mean() if reduce == "mean" else error.sum()
+        if step:
+            agent.critic_optimizer.zero_grad()
+            value.backward(retain_graph=True)
+            agent.critic_optimizer.step()
+        return value
+    return loss
+
+
+def test_critic_loss_checker_passes_a_right_answer_and_the_library(capsys):
+    rl.check_critic_loss(right_critic_loss)
+    rl.check_critic_loss(lambda agent, batch: agent.critic_loss(batch))
+    assert capsys.readouterr().out.count("all 2 checks passed") == 2
+
+
+@pytest.mark.parametrize("wrong, reason", [
+    (critic_loss_with(target_critic="critics", target_actor="actor_local"), "target networks"),
+    (critic_loss_with(target_actor="actor_local"), "target actor"),
+    (critic_loss_with(detach=False), "no_grad"),
+    (critic_loss_with(done=lambda d: torch.zeros_like(d)), "terminal transition must not bootstrap"),
+    (critic_loss_with(done=lambda d: 1 - d), "wrong way"),
+    (critic_loss_with(discount=lambda agent: agent.config.gamma), "own discount.*not gamma"),
+    (critic_loss_with(discount=lambda agent: agent.config.gamma ** agent.config.n_step), "gamma \\*\\* n_step"),
+    (critic_loss_with(reduce="sum"), "mean, not sum"),
+    (critic_loss_with(step=True), "changed the networks' weights"),
+    (lambda agent, batch: right_critic_loss(agent, batch).item(), "scalar tensor"),
+])
+def test_critic_loss_checker_names_what_is_wrong(wrong, reason):
+    with pytest.raises(AssertionError, match=reason):
+        rl.check_critic_loss(wrong)
+
+
+def right_actor_loss(agent, batch):
+    return -agent.critics[0](batch.obs, agent.actor_local(batch.obs)).mean()
+
+
+def actor_loss_stepping_the_critic(agent, batch):
+    loss = right_actor_loss(agent, batch)
+    agent.critic_optimizer.zero_grad()
+    loss.backward(retain_graph=True)
+    agent.critic_optimizer.step()  # the classic mistake: the critic's optimiser stepped by the actor's loss
+    return loss
+
+
+def actor_loss_with_backward(agent, batch):
+    loss = right_actor_loss(agent, batch)
+    loss.backward(retain_graph=True)
+    return loss
+
+
+def test_actor_loss_checker_passes_a_right_answer_and_the_library(capsys):
+    rl.check_actor_loss(right_actor_loss)
+    rl.check_actor_loss(lambda agent, batch: agent.actor_loss(batch))
+    assert capsys.readouterr().out.count("all 2 checks passed") == 2
+
+
+@pytest.mark.parametrize("wrong, reason", [
+    (lambda agent, batch: -right_actor_loss(agent, batch), "the sign"),
+    (lambda agent, batch: -agent.critics[0](batch.obs, batch.actions).mean(), "the actor's own actions"),
+    (lambda agent, batch: -agent.critic_targets[0](batch.obs, agent.actor_local(batch.obs)).mean(), "not its target"),
+    (lambda agent, batch: -agent.critics[0](batch.obs, agent.actor_target(batch.obs)).mean(), "agent.actor_local"),
+    (lambda agent, batch: -agent.critics[0](batch.obs, agent.actor_local(batch.obs)).sum(), "mean, not sum"),
+    (actor_loss_stepping_the_critic, "critic's weights changed"),
+    (actor_loss_with_backward, "gradients into the critic"),
+])
+def test_actor_loss_checker_names_what_is_wrong(wrong, reason):
+    with pytest.raises(AssertionError, match=reason):
+        rl.check_actor_loss(wrong)
+
+
+# -- the capstone ------------------------------------------------------------------------------
+
+
+class MyAgent(rl.DDPGAgent):
+    def critic_loss(self, batch):
+        return right_critic_loss(self, batch)
+
+    def actor_loss(self, batch):
+        return right_actor_loss(self, batch)
+
+    def update_targets(self):
+        for local, target in [(self.critics[0], self.critic_targets[0]), (self.actor_local, self.actor_target)]:
+            right_soft_update(local, target, self.config.tau)
+
+
+class MyNoise(rl.OUNoise):
+    def sample(self):
+        self.state = right_ou_step(self.state, self.mu, self.theta, self.sigma, self.rng)
+        return self.state.copy()
+
+
+def capstone_agent(terminal=False):
+    agent = MyAgent(33, 4, 2, rl.DDPGConfig(batch_size=8, warmup_steps=0), seed=0)
+    agent.buffer, agent.noise = NoWrapBuffer(100, 33, 4, seed=0), MyNoise((2, 4), seed=0)
+    agent.step(np.zeros((2, 33)), np.zeros((2, 4)), np.zeros(2), np.zeros((2, 33)), np.array([terminal, False]))
+    for _ in range(3):
+        agent.step(np.zeros((2, 33)), np.zeros((2, 4)), np.zeros(2), np.zeros((2, 33)), np.zeros(2, dtype=bool))
+    return agent
+
+
+def test_capstone_checker_passes_own_pieces_that_learned(capsys):
+    rl.check_capstone(capstone_agent(), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1])
+    assert "all 3 checks passed" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("agent, scores, reason", [
+    (lambda: rl.DDPGAgent(33, 4, 2), [1.0] * 6, "still the library's ReplayBuffer"),
+    (lambda: capstone_agent(terminal=True), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1], "stored as terminal"),
+    (capstone_agent, [0.6, 0.7, 0.6, 0.8, 0.7, 0.6], "did not learn"),
+])
+def test_capstone_checker_names_what_is_wrong(agent, scores, reason):
+    with pytest.raises(AssertionError, match=reason):
+        rl.check_capstone(agent(), scores)
 
 
 # -- soft update -------------------------------------------------------------------------------
@@ -142,3 +358,53 @@ def test_soft_update_checker_passes_a_right_answer_and_the_library(capsys):
 def test_soft_update_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
         rl.check_soft_update(wrong)
+
+
+# -- the learner's notebooks -------------------------------------------------------------------
+
+
+def test_blank_solutions_keeps_the_code_around_and_says_what_to_write():
+    source = ("def f(x):\n    # double x\n    ### BEGIN SOLUTION\n    return 2 * x\n    ### END SOLUTION\n\n\n"
+              "rl.check(f)")
+    blank = rl.blank_solutions(source)
+    assert blank == ("def f(x):\n    # double x\n    raise NotImplementedError('not written yet: double x')\n\n\n"
+                     "rl.check(f)")
+    with pytest.raises(ValueError, match="no ### END SOLUTION"):
+        rl.blank_solutions("### BEGIN SOLUTION\nx = 1")
+
+
+def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
+    import json
+    import pathlib
+    import subprocess
+    import sys
+
+    import nbclient
+    import nbformat
+
+    root = pathlib.Path(rl.__file__).parent
+    done = subprocess.run([sys.executable, str(root / "reacher_lib.py"), "exercises", "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    written = sorted(p.name for p in tmp_path.glob("*.ipynb"))
+    assert written == ["02_replay_buffer.ipynb", "03_exploration_noise.ipynb", "04_actor_and_critic.ipynb",
+                       "05_soft_updates.ipynb", "09_your_own_ddpg.ipynb"]
+    for name in written:
+        shipped = json.loads((root / "notebooks" / name).read_text())
+        learner = json.loads((tmp_path / name).read_text())
+        blanks = 0
+        for mine, theirs in zip(learner["cells"], shipped["cells"]):
+            text, answer = "".join(mine["source"]), "".join(theirs["source"])
+            assert mine["cell_type"] == "markdown" or ("### BEGIN SOLUTION" not in text and not mine.get("outputs"))
+            blanks += text.count("raise NotImplementedError('not written yet") + text.count('raise NotImplementedError("not written yet')
+            # the solutions put back give the shipped notebook, which the suite runs under nbval
+            assert rl.blank_solutions(answer).replace('sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
+                                                      f"sys.path.insert(0, {str(root)!r})  # where reacher_lib.py lives") == text
+        assert blanks >= 1, name
+        # run from anywhere, every blank stops its exercise with "not written yet", and nothing else fails
+        notebook = nbformat.read(tmp_path / name, as_version=4)
+        nbclient.NotebookClient(notebook, timeout=600, allow_errors=True, kernel_name="python3",
+                                resources={"metadata": {"path": str(tmp_path)}}).execute()
+        errors = [o for c in notebook.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
+        assert errors, name
+        assert all("not written yet" in o["evalue"] for o in errors), (name, [o["evalue"] for o in errors])

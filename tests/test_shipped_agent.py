@@ -97,7 +97,7 @@ def test_cli_train_refuses_bad_folders_and_resume_with_set_in_one_line(tmp_path)
     done = run_cli("train", "--max-episodes", "1", "--out", str(blocker / "run"), "--quiet")
     assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "cannot write" in done.stderr
     done = run_cli("train", "--resume", str(tmp_path), "--quiet")
-    assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "not a training run" in done.stderr
+    assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "nothing to resume" in done.stderr
     done = run_cli("train", "--resume", str(tmp_path), "--set", "n_step=1")
     assert done.returncode == 2 and "usage:" in done.stderr and "drop --set" in done.stderr
 
