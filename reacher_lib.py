@@ -2857,14 +2857,15 @@ def _cmd_train(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     out = args.resume or args.out
     checkpoint = os.path.join(out, "checkpoint.pt")
-    config = args.config
-    if args.resume:  # the run goes on with its own configuration
+    config, arms = args.config, args.arms or NUM_ARMS
+    if args.resume:  # the run goes on with its own configuration and arms
         try:
-            config = DDPGAgent.from_checkpoint(checkpoint).config
+            saved = DDPGAgent.from_checkpoint(checkpoint)
         except (OSError, ValueError) as exc:
             sys.exit(f"reacher_lib.py: train --resume: nothing to resume: {exc}")
+        config, arms = saved.config, saved.num_arms
     _make_writable_folder(out, "train")
-    with ReacherEnv(seed=args.seed) as env:
+    with ReacherEnv(arms, seed=args.seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=args.seed)
         try:
             history = train(env, agent, args.max_episodes, checkpoint=checkpoint, resume=bool(args.resume),
@@ -2874,7 +2875,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
         agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
     history.write_csv(os.path.join(out, "scores.csv"))
     _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
-    history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, config=dataclasses.asdict(config),
+    history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, num_arms=arms,
+                          config=dataclasses.asdict(config),
                           torch_threads=torch.get_num_threads(), resumed=bool(args.resume),
                           command=" ".join(["python reacher_lib.py", *args.argv]))
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
@@ -3021,12 +3023,24 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
 
 
+MAX_TRAINING_ARMS = 100  # `train --arms`: the benchmarks' largest count; more is possible from Python
+
+
+def _arm_count(text: str) -> int:
+    value = _positive_int(text)
+    if value > MAX_TRAINING_ARMS:
+        raise argparse.ArgumentTypeError(f"expected 1 to {MAX_TRAINING_ARMS} arms, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reacher_lib.py", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
     train_cmd.add_argument("--seed", type=int, default=0)
     train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES)
+    train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
+                           f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms")
     train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
                            "scores.png and summary.json (default: runs/train)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -3077,8 +3091,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.argv = argv
     if args.command == "train":
-        if args.resume and args.set:
-            parser.error("train --resume continues the run with its own DDPGConfig: drop --set")
+        if args.resume and (args.set or args.arms):
+            parser.error("train --resume continues the run with its own DDPGConfig and arms: drop --set and --arms")
         try:
             args.config = DDPGConfig(**dict(args.set))
         except (ValueError, TypeError) as exc:

@@ -150,3 +150,20 @@ def test_cli_refuses_a_plain_pickle_without_torchs_warning(tmp_path):
     done = run_cli("evaluate", str(path))
     assert done.returncode != 0 and done.stderr.strip().count("\n") == 0, done.stderr
     assert "not a reacher_lib checkpoint" in done.stderr and "Warning" not in done.stderr
+
+
+def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
+    # the original's one-arm version from the command line: the same files, one arm's column
+    done = run_cli("train", "--arms", "1", "--seed", "2", "--max-episodes", "2", "--out", str(tmp_path), "--quiet",
+                   "--set", "warmup_steps=200", "--set", "batch_size=64", "--threads", "1", timeout=600)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["num_arms"] == 1 and summary["episodes"] == 2 and summary["updates"] > 0
+    header = (tmp_path / "scores.csv").read_text().splitlines()[0]
+    assert header == "episode,score,window_mean,arm_0"
+    assert rl.DDPGAgent.from_checkpoint(tmp_path / "agent.pt").num_arms == 1
+    for bad in ("0", "101", "two"):
+        done = run_cli("train", "--arms", bad, "--quiet")
+        assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad
+    done = run_cli("train", "--resume", str(tmp_path), "--arms", "20")
+    assert done.returncode == 2 and "drop --set and --arms" in done.stderr
