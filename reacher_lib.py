@@ -1890,7 +1890,7 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
 def _loss_exercise_agent() -> tuple[DDPGAgent, Batch]:
     """A small agent whose target networks differ from its networks, and a batch of 64 transitions
     with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
-    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, warmup_steps=0)
+    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0)
     agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
                       obs_scale=OBSERVATION_SCALE)
     other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,
@@ -2020,13 +2020,13 @@ def check_actor_loss(fn: Callable) -> None:
     networks = [critic, target_critic, actor, target_actor]
 
     def value() -> str | None:
-        before = _snapshot(networks)
+        critics_before = _snapshot([critic, target_critic])
         for m in networks:
             m.zero_grad(set_to_none=True)
         loss = fn(agent, batch)
         if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
             return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}"
-        if _parameters_changed([critic, target_critic], before[:2 * len(list(critic.parameters()))]):
+        if _parameters_changed([critic, target_critic], critics_before):
             return ("the critic's weights changed while computing the actor's loss: an optimiser was stepped"
                     " on it. Return the loss; `learn` steps the actor's optimiser alone")
         if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
