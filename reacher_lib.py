@@ -35,6 +35,8 @@ import functools
 import json
 import math
 import os
+import pickle
+import subprocess
 import sys
 import tempfile
 import time
@@ -274,7 +276,7 @@ class ReacherEnv:
         self.max_steps = _check_positive_int(max_steps, "max_steps")  # 1000 in the original; fewer for quick tests
         self.render_mode = render_mode
         self.step_seconds = 0.0  # time spent in `step` since the environment was made: a hook for timing
-        self._rng = np.random.default_rng(seed)
+        self.np_random = np.random.default_rng(seed)
         with _quiet_c_output():
             self._client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         self._build_scene()
@@ -291,6 +293,29 @@ class ReacherEnv:
     @goal_speed.setter
     def goal_speed(self, value: float) -> None:
         self._goal_speed = _check_goal_speed(value)
+
+    @property
+    def np_random(self) -> np.random.Generator:
+        """The generator each reset draws the goals' start angles and speeds from (Gymnasium's name)."""
+        return self._rng
+
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        if not isinstance(value, np.random.Generator):
+            raise ValueError(f"np_random must be a numpy.random.Generator, got {type(value).__name__}")
+        self._rng = value
+
+    def __getstate__(self) -> dict:
+        """What a copy in another process needs (pickle, `EnvWorker`): the settings and the generator.
+        A copy has its own PyBullet world and starts before its first reset."""
+        return {"num_arms": self.num_arms, "goal_radius": self.goal_radius, "goal_speed": self.goal_speed,
+                "render_mode": self.render_mode, "max_steps": self.max_steps, "np_random": self.np_random}
+
+    def __setstate__(self, state: dict) -> None:
+        settings = dict(state)
+        generator = settings.pop("np_random")
+        self.__init__(**settings)
+        self.np_random = generator
 
     # -- building the scene --------------------------------------------------------------------
 
@@ -370,13 +395,13 @@ class ReacherEnv:
         """
         self._check_open()
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
+            self.np_random = np.random.default_rng(seed)
         n = self.num_arms
         self._q, self._qd = np.zeros((n, 4)), np.zeros((n, 4))
         self._frames = _arm_frames(self._q)
         self._write_joint_states()
-        start = self._rng.integers(0, 360, n).astype(np.float64)  # whole degrees, as Random.Range(0, 360)
-        self._goal_rate = self._rng.uniform(-self.goal_speed, self.goal_speed, n)  # degrees per physics step
+        start = self.np_random.integers(0, 360, n).astype(np.float64)  # whole degrees, as Random.Range(0, 360)
+        self._goal_rate = self.np_random.uniform(-self.goal_speed, self.goal_speed, n)  # degrees per physics step
         # The goals' whole paths, relative to the shoulders, one row per physics step of the episode.
         ticks = np.arange(self.max_steps * PHYSICS_STEPS_PER_STEP + 1)[:, None]
         angle = np.radians(start + self._goal_rate * ticks)
@@ -2136,14 +2161,177 @@ class TrainingHistory:
             json.dump({**self.summary(), **about}, f, indent=2)
 
 
+# -- the overlapped loop: the physics in a second process ------------------------------------------
+
+
+def _env_worker() -> None:
+    """The worker process (`EnvWorker`): makes the environment it is sent, then resets and steps it
+    as the training process asks, reading requests from stdin and answering on stdout (pickles).
+
+    Every request gets one reply: ("ok", result, seconds spent in env.step so far) or ("error",
+    the exception, ...). It ends on "close" (replying with its generator) or when stdin closes.
+    """
+    inbox, outbox = sys.stdin.buffer, os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # anything C code prints goes to stderr, not into the replies
+
+    def reply(*message) -> None:
+        pickle.dump(message, outbox, protocol=pickle.HIGHEST_PROTOCOL)
+        outbox.flush()
+
+    try:
+        state = pickle.load(inbox)
+    except EOFError:
+        return
+    env = ReacherEnv.__new__(ReacherEnv)
+    env.__setstate__(state)
+    with env:
+        while True:
+            try:
+                command, value = pickle.load(inbox)
+            except EOFError:  # the training process has gone
+                return
+            if command == "close":
+                return reply("ok", env.np_random, env.step_seconds)
+            try:
+                result = env.reset(seed=value)[0] if command == "reset" else env.step(value)[:4]
+            except Exception as exc:  # noqa: BLE001 (raised again in the training process)
+                reply("error", exc, env.step_seconds)
+            else:
+                reply("ok", result, env.step_seconds)
+
+
+class EnvWorker:
+    """A copy of a ReacherEnv stepping in its own process, so that the arms take one step while this
+    process learns from the last: the overlapped training loop, `train(..., overlap=True)`.
+
+    step_async(actions) starts a step and step_wait() returns (obs, reward, terminated, truncated),
+    as in Gymnasium's AsyncVectorEnv; `rollout(policy)` is `rollout` with each step's physics
+    started before the previous transition is handed on. The copy starts from the environment's
+    settings and generator (`ReacherEnv.__getstate__`); `close()` ends the process and leaves the
+    copy's generator in `np_random`. A worker that dies raises RuntimeError on the next reply.
+
+    The worker is a fresh Python (`subprocess`) that imports this file, not a `multiprocessing`
+    child: that would run a learner's script again unless it had an `if __name__ == "__main__"` guard.
+    """
+
+    def __init__(self, env: ReacherEnv) -> None:
+        if env.render_mode == "human":
+            raise ValueError("overlap=True steps a copy of the environment in another process, where no window"
+                             " can show it: train a human-rendered environment with overlap=False")
+        here = os.path.dirname(os.path.abspath(__file__))
+        code = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); sys.path.insert(0, sys.argv[1]);"
+                " import reacher_lib; reacher_lib._env_worker()")
+        # its own session: Ctrl-C at a terminal is the training process's to handle, and it closes us
+        self.process = subprocess.Popen([sys.executable, "-c", code, here], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, start_new_session=os.name == "posix")
+        self.num_arms, self.max_steps = env.num_arms, env.max_steps
+        self.step_seconds = 0.0  # the worker's time in env.step: the physics' share of the run
+        self.np_random: np.random.Generator | None = None  # the copy's generator, once closed
+        self._waiting = 0  # requests sent whose replies have not been read
+        self._closed = False
+        self._write(env.__getstate__())
+
+    def _write(self, message) -> None:
+        try:
+            pickle.dump(message, self.process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            self.process.stdin.flush()
+        except (BrokenPipeError, ConnectionError, OSError):
+            raise self._died() from None
+
+    def _send(self, command: str, value=None) -> None:
+        if self._closed:
+            raise RuntimeError("this EnvWorker is closed")
+        self._write((command, value))
+        self._waiting += 1
+
+    def _receive(self):
+        try:
+            status, result, self.step_seconds = pickle.load(self.process.stdout)
+        except (EOFError, ConnectionError, pickle.UnpicklingError):
+            self._waiting = 0
+            raise self._died() from None
+        self._waiting -= 1
+        if status == "error":
+            raise result
+        return result
+
+    def _died(self) -> RuntimeError:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=5.0)
+        return RuntimeError(f"the physics worker process (pid {self.process.pid}) died (exit code"
+                            f" {self.process.poll()}): the run cannot go on; its error, if any, is printed above;"
+                            " overlap=False runs the physics in this process")
+
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        self._send("reset", seed)
+        return self._receive()
+
+    def step_async(self, actions) -> None:
+        self._send("step", actions)
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self._receive()
+
+    def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None) -> Iterator[Transition]:
+        """One episode as `rollout` yields it, with the physics one step ahead: the action for step
+        t + 1 is chosen, and its physics started, before transition t is yielded, so that whatever
+        the caller does with transition t (learn from it) runs while the arms move."""
+        obs = self.reset(seed)
+        actions = policy(obs)
+        self.step_async(actions)
+        while True:
+            next_obs, rewards, terminated, truncated = self.step_wait()
+            done = (terminated | truncated).all()
+            if not done:
+                next_actions = policy(next_obs)
+                self.step_async(next_actions)
+            yield Transition(obs, actions, rewards, next_obs, terminated, truncated)
+            if done:
+                return
+            obs, actions = next_obs, next_actions
+
+    def close(self) -> None:
+        """End the worker process (waiting for a step under way first); safe to call twice."""
+        if self._closed:
+            return
+        try:
+            while self._waiting:  # a step still under way, after Ctrl-C or an error
+                with contextlib.suppress(ValueError, RuntimeError):  # its error is not the one to report
+                    self._receive()
+            self._send("close")
+            self.np_random = self._receive()
+        except Exception:  # noqa: BLE001 (it had died, or the pipe broke: nothing to hand back)
+            pass
+        finally:
+            self._closed = True
+            for stream in (self.process.stdin, self.process.stdout):
+                with contextlib.suppress(OSError):
+                    stream.close()
+            try:
+                self.process.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+    def __enter__(self) -> "EnvWorker":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
           threshold: float = SOLVE_THRESHOLD, window: int = SOLVE_WINDOW, stop_when_solved: bool = True,
           checkpoint: str | os.PathLike | None = None, checkpoint_every: int = 10, resume: bool = False,
-          progress: bool = True) -> TrainingHistory:
+          progress: bool = True, overlap: bool = True) -> TrainingHistory:
     """Train `agent` on `env` for up to `max_episodes` episodes; stop when solved unless told to go on.
 
     Every step, all arms act in one forward pass and their transitions go to the one shared
-    buffer. With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
+    buffer. With `overlap` (the default) a copy of `env` steps in a worker process (`EnvWorker`)
+    while this one learns: the arms take step t + 1 while the agent stores step t and does the
+    updates it schedules, so the action for step t + 1 comes from the networks as they were
+    before those updates. The order of every draw is fixed, so the same seeds give the same run.
+    `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it. With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
     episodes, at the end, and at Ctrl-C (which stops cleanly and returns what there is);
     `resume=True` continues from that file. A NaN or inf loss stops training with a RuntimeError
     and leaves the last good checkpoint in place.
@@ -2163,13 +2351,17 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
         for row in before.pop("arm_scores"):
             tracker.add(row)
             arm_rows.append(row)
-    start, physics_start, env_steps = time.perf_counter(), env.step_seconds, before["env_steps"]
+    _check_choice(overlap, "overlap", (False, True))
+    worker = EnvWorker(env) if overlap else None
+    physics = worker or env  # whichever steps the arms keeps the time spent in env.step
+    episode = worker.rollout if worker else functools.partial(rollout, env)
+    start, physics_start, env_steps = time.perf_counter(), physics.step_seconds, before["env_steps"]
 
     def history(interrupted: bool = False) -> TrainingHistory:
         return TrainingHistory(np.array(arm_rows).reshape(len(arm_rows), env.num_arms),
                                np.array(tracker.episode_scores), np.array(tracker.window_means), tracker.solved_at,
                                before["wall_seconds"] + time.perf_counter() - start, env_steps, agent.updates,
-                               interrupted, before["physics_seconds"] + env.step_seconds - physics_start,
+                               interrupted, before["physics_seconds"] + physics.step_seconds - physics_start,
                                tracker.window, _peak_memory_mib())
 
     def save() -> None:
@@ -2181,7 +2373,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
         while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
             agent.reset()
             arm_scores = np.zeros(env.num_arms)
-            for step in rollout(env, agent.act):
+            for step in episode(agent.act):
                 losses = agent.step(*step)
                 if losses is not None and not all(math.isfinite(v) for v in losses.values()):
                     kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
@@ -2197,12 +2389,23 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
                 save()
     except KeyboardInterrupt:
         agent.episodes = tracker.episodes  # the unfinished episode does not count (nor decay the noise)
+        _end_worker(worker, env)
         save()
         return history(interrupted=True)
     finally:
         bar.close()
+        _end_worker(worker, env)
     save()
     return history()
+
+
+def _end_worker(worker: EnvWorker | None, env: ReacherEnv) -> None:
+    """Close the worker (on every way out of `train`) and carry its generator back to `env`, so that
+    training again goes on with new goals as it would have without the worker."""
+    if worker is not None:
+        worker.close()
+        if worker.np_random is not None:
+            env.np_random = worker.np_random
 
 
 def check_capstone(agent: DDPGAgent, scores) -> None:
@@ -2869,13 +3072,13 @@ def _cmd_train(args: argparse.Namespace) -> None:
         agent = DDPGAgent.for_env(env, config, seed=args.seed)
         try:
             history = train(env, agent, args.max_episodes, checkpoint=checkpoint, resume=bool(args.resume),
-                            progress=not args.quiet)
+                            progress=not args.quiet, overlap=not args.no_overlap)
         except ValueError as exc:  # for example a checkpoint of another configuration or arm
             sys.exit(f"reacher_lib.py: train: {exc}")
         agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
     history.write_csv(os.path.join(out, "scores.csv"))
     _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
-    history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, num_arms=arms,
+    history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, num_arms=arms, overlap=not args.no_overlap,
                           config=dataclasses.asdict(config),
                           torch_threads=torch.get_num_threads(), resumed=bool(args.resume),
                           command=" ".join(["python reacher_lib.py", *args.argv]))
@@ -3047,6 +3250,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--set", type=_config_setting, action="append", default=[], metavar="FIELD=VALUE",
                            help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable)")
     train_cmd.add_argument("--threads", type=_positive_int, help="torch threads (default: torch's choice)")
+    train_cmd.add_argument("--no-overlap", action="store_true", help="step the arms in this process, one thing at"
+                           " a time, as the notebooks teach (default: the arms step in a second process while the"
+                           " agent learns; both are deterministic)")
     train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
                            " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig")
     train_cmd.set_defaults(run=_cmd_train)

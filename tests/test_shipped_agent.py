@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 
 import reacher_lib as rl
@@ -83,11 +84,14 @@ def test_cli_train_writes_its_outputs(tmp_path):
     rows = (tmp_path / "scores.csv").read_text().splitlines()
     assert rows[0].startswith("episode,score,window_mean,arm_0") and len(rows) == 3
     assert summary["resumed"] is False and summary["window"] == 100 and summary["peak_memory_mib"] > 100
-    # --resume DIR goes on from DIR/checkpoint.pt, with the run's own configuration
-    done = run_cli("train", "--resume", str(tmp_path), "--max-episodes", "3", "--quiet", "--threads", "1", timeout=900)
+    assert summary["overlap"] is True  # the default: the arms step in a worker process
+    # --resume DIR goes on from DIR/checkpoint.pt, with the run's own configuration; here in one process
+    done = run_cli("train", "--resume", str(tmp_path), "--max-episodes", "3", "--quiet", "--threads", "1",
+                   "--no-overlap", timeout=900)
     assert done.returncode == 0, done.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["episodes"] == 3 and summary["resumed"] is True and summary["config"]["batch_size"] == 128
+    assert summary["overlap"] is False and "--no-overlap" in summary["command"]
     assert len((tmp_path / "scores.csv").read_text().splitlines()) == 4
 
 
@@ -102,6 +106,19 @@ def test_cli_train_refuses_bad_folders_and_resume_with_set_in_one_line(tmp_path)
     assert done.returncode == 2 and "usage:" in done.stderr and "drop --set" in done.stderr
 
 
+def _children_of(parent: int) -> list[int]:
+    found = []
+    for entry in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                if int(f.read().rsplit(")", 1)[1].split()[1]) == parent:
+                    found.append(int(entry))
+        except OSError:
+            continue
+    return found
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads the process table from /proc")
 def test_cli_train_stops_at_ctrl_c_saves_and_exits_130(tmp_path):
     import signal
     import time
@@ -112,9 +129,12 @@ def test_cli_train_stops_at_ctrl_c_saves_and_exits_130(tmp_path):
                                # a job started in the background inherits SIGINT ignored: undo that, as a shell would
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(15)  # past the imports and the environment's start, into the first episodes
+    workers = _children_of(process.pid)
+    assert len(workers) == 1  # the physics worker
     process.send_signal(signal.SIGINT)
     out, err = process.communicate(timeout=300)
     assert process.returncode == 130, err
+    assert not any(os.path.exists(f"/proc/{pid}") for pid in workers)  # it ended with the run: no orphan
     assert "--resume" in err
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["interrupted"] is True and (tmp_path / "checkpoint.pt").is_file()
@@ -162,6 +182,7 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
     header = (tmp_path / "scores.csv").read_text().splitlines()[0]
     assert header == "episode,score,window_mean,arm_0"
     assert rl.DDPGAgent.from_checkpoint(tmp_path / "agent.pt").num_arms == 1
+    assert summary["overlap"] is True
     for bad in ("0", "101", "two"):
         done = run_cli("train", "--arms", bad, "--quiet")
         assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad

@@ -83,6 +83,86 @@ def test_train_is_reproducible_from_the_seeds():
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
+def test_both_loops_are_deterministic_and_the_overlapped_acts_one_update_behind():
+    def run(overlap, **config):
+        env, agent = quick_setup(seed=4, **config)
+        history = rl.train(env, agent, max_episodes=2, window=100, progress=False, overlap=overlap)
+        weights = torch.cat([p.detach().flatten() for p in agent.actor_local.parameters()])
+        next_goals = env.reset()[0][:, rl.OBSERVATION_LAYOUT["goal_speed"]]
+        return history.arm_scores, weights, agent.updates, next_goals
+
+    for overlap in (True, False):
+        first, second = run(overlap), run(overlap)
+        np.testing.assert_array_equal(first[0], second[0])  # the same seed gives the same run
+        assert torch.equal(first[1], second[1]) and first[2] == second[2] > 0
+    # Without learning (all steps warm-up), the two loops see the same physics, and the environment's
+    # generator goes on from where the worker's copy left it.
+    overlapped, sequential = run(True, warmup_steps=1000), run(False, warmup_steps=1000)
+    np.testing.assert_array_equal(overlapped[0], sequential[0])
+    np.testing.assert_array_equal(overlapped[3], sequential[3])
+    # With learning, the overlapped loop acts before the step's updates: another (still seeded) run.
+    assert not np.array_equal(run(True)[0], run(False)[0])
+
+
+def _children() -> set[int]:
+    """Live child processes of this one (Linux's /proc), to check that no worker outlives its run."""
+    import os
+
+    found = set()
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == os.getpid() and fields[0] != "Z":
+                found.add(int(entry))
+    return found
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc/self"), reason="reads the process table from /proc")
+def test_the_worker_ends_with_the_run_on_ctrl_c_and_on_errors(tmp_path, monkeypatch):
+    before = _children()
+    env, agent = quick_setup()
+    real_step, calls = agent.step, []
+
+    def step(*transition):
+        calls.append(1)
+        assert len(_children() - before) == 1  # the worker steps the arms meanwhile
+        if len(calls) == 70:  # in the second episode
+            raise KeyboardInterrupt
+        return real_step(*transition)
+
+    monkeypatch.setattr(agent, "step", step)
+    history = rl.train(env, agent, max_episodes=10, window=100, checkpoint=tmp_path / "run.pt", progress=False)
+    assert history.interrupted and len(history.episode_scores) == 1 and agent.episodes == 1
+    assert _children() == before
+    monkeypatch.setattr(agent, "step", lambda *transition: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        rl.train(env, agent, max_episodes=2, progress=False)
+    assert _children() == before
+
+
+def test_a_dead_worker_is_a_clear_error_not_a_hang():
+    env, _ = quick_setup()
+    worker = rl.EnvWorker(env)
+    worker.reset(seed=0)
+    worker.process.kill()
+    worker.process.wait()
+    with pytest.raises(RuntimeError, match="physics worker process .* died"):
+        worker.step_async(np.zeros((2, 4)))
+        worker.step_wait()
+    worker.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        worker.reset()
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 4\)"):  # its errors are the env's
+        with rl.EnvWorker(env) as fresh:
+            fresh.reset()
+            fresh.step_async(np.zeros(3))
+            fresh.step_wait()
+
+
 def test_checkpoint_and_resume_continue_the_run(tmp_path):
     path = tmp_path / "run.pt"
     env, agent = quick_setup()
@@ -109,7 +189,7 @@ def test_ctrl_c_stops_cleanly_saves_and_returns_what_there_is(tmp_path, monkeypa
         return real_step(actions)
 
     monkeypatch.setattr(env, "step", step)
-    history = rl.train(env, agent, max_episodes=10, window=100, checkpoint=path, progress=False)
+    history = rl.train(env, agent, max_episodes=10, window=100, checkpoint=path, progress=False, overlap=False)
     assert history.interrupted and len(history.episode_scores) == 2
     assert agent.episodes == 2  # the unfinished third episode does not count
     state = torch.load(path, weights_only=True)
