@@ -449,14 +449,21 @@ class ReacherEnv:
         self.step_seconds += time.perf_counter() - start
         return obs, reward, terminated, truncated, {"goal_distance": distance[-1]}
 
-    def bare_physics_step(self, joint_torques: np.ndarray) -> None:
+    def bare_physics_step(self, joint_torques: np.ndarray, state_round_trip: bool = False) -> None:
         """Set joint torques (num_arms, 4) and advance PyBullet one physics step, and nothing else:
         no drag, speed cap, state read, reward or observation. The cost any torque-driven PyBullet
-        simulation of these bodies must pay, for the benchmark; `reset()` before using `step` again."""
+        simulation of these bodies must pay, for the benchmark; `reset()` before using `step` again.
+
+        With `state_round_trip`, also read every joint's state and write it back, as the speed cap
+        must on a physics step where an arm is over it: the floor under any capped simulation
+        through PyBullet's Python calls, before any arithmetic of its own."""
         self._check_open()
         self._steps = None  # the arms' model no longer matches the bodies
         self._write_torques(np.asarray(joint_torques, dtype=np.float64))
         pb.stepSimulation(physicsClientId=self._client)
+        if state_round_trip:
+            self._read_joint_states()
+            self._write_joint_states()
 
     def torque_map(self) -> np.ndarray:
         """(num_arms, 4, 4) matrices B with joint torques = MAX_TORQUE * B @ action, for the current pose.
@@ -2353,6 +2360,8 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
             arm_rows.append(row)
     _check_choice(overlap, "overlap", (False, True))
     worker = EnvWorker(env) if overlap else None
+    threads = torch.get_num_threads()  # restored at the end
+    torch.set_num_threads(learner_threads(overlap))
     physics = worker or env  # whichever steps the arms keeps the time spent in env.step
     episode = worker.rollout if worker else functools.partial(rollout, env)
     start, physics_start, env_steps = time.perf_counter(), physics.step_seconds, before["env_steps"]
@@ -2395,8 +2404,19 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     finally:
         bar.close()
         _end_worker(worker, env)
+        torch.set_num_threads(threads)
     save()
     return history()
+
+
+def learner_threads(overlap: bool) -> int:
+    """The torch threads `train` learns with: torch's setting, less one core for the worker when the
+    loops overlap (two programs busy-waiting for the same cores slow each other down many times over)."""
+    threads = torch.get_num_threads()
+    if not overlap:
+        return threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(threads, cores - 1))
 
 
 def _end_worker(worker: EnvWorker | None, env: ReacherEnv) -> None:
@@ -2827,7 +2847,9 @@ def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repe
     The two are timed alternately, `repeats` times each; the times are the best runs (the least
     disturbed by other work on the machine) and the ratio is the median of the repeats' ratios. The
     bare run is what any torque-driven PyBullet simulation of these bodies must do: set the same
-    torques and call `stepSimulation`, 4 times per environment step (`ReacherEnv.bare_physics_step`).
+    torques and call `stepSimulation`, 4 times per environment step (`ReacherEnv.bare_physics_step`);
+    `round_trip_over_bare` adds reading and writing back the joints' state on each physics step,
+    which the speed cap needs whenever an arm is over it (the floor under `env_over_bare` here).
     The actions are held fixed, so the arms spin up to the speed cap and stay there: the
     environment's most expensive case (the cap's joint-state write happens every physics step).
     """
@@ -2839,13 +2861,14 @@ def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repe
             for _ in rollout(env, lambda obs: actions):
                 pass
 
-        def run_bare() -> None:
+        def run_bare(state_round_trip: bool = False) -> None:
             env.reset()
             for _ in range(steps * PHYSICS_STEPS_PER_STEP):
-                env.bare_physics_step(torques)
+                env.bare_physics_step(torques, state_round_trip)
 
-        times = np.array([[_best_time(run, 1) for run in (run_env, run_bare)] for _ in range(repeats)])
-    env_seconds, bare_seconds = times.min(axis=0)
+        runs = (run_env, run_bare, functools.partial(run_bare, state_round_trip=True))
+        times = np.array([[_best_time(run, 1) for run in runs] for _ in range(repeats)])
+    env_seconds, bare_seconds, _ = times.min(axis=0)
     return {
         "num_arms": num_arms,
         "steps": steps,
@@ -2854,6 +2877,7 @@ def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repe
         "episode_seconds": env_seconds * MAX_STEPS / steps,
         "bare_physics_steps_per_second": steps * PHYSICS_STEPS_PER_STEP / bare_seconds,
         "env_over_bare": float(np.median(times[:, 0] / times[:, 1])),
+        "round_trip_over_bare": float(np.median(times[:, 2] / times[:, 1])),
     }
 
 
@@ -2941,6 +2965,68 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
     return {"warmup": warmup, "early": early, "late": late, "late_episode": slowest + 1,
             "updates_for_100_episodes": sum(updates), "minutes_for_100_episodes": scale * seconds / 60,
             "physics_share_for_100_episodes": physics / seconds}
+
+
+@contextlib.contextmanager
+def _torch_threads(count: int) -> Iterator[None]:
+    saved = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
+
+
+def _episode_seconds(env: ReacherEnv, agent: DDPGAgent, overlap: bool) -> float:
+    """Wall seconds of one training episode (act, step, store, learn), in the overlapped loop or the
+    sequential one; the worker's start, paid once per run, is not counted."""
+    with EnvWorker(env) if overlap else contextlib.nullcontext() as worker, _torch_threads(learner_threads(overlap)):
+        if worker is not None:
+            worker.reset()  # waits for the worker to start
+        episode = worker.rollout if worker else functools.partial(rollout, env)
+        start = time.perf_counter()
+        agent.reset()
+        for step in episode(agent.act):
+            agent.step(*step)
+        return time.perf_counter() - start
+
+
+def benchmark_loops(config: DDPGConfig | None = None, seed: int = 0, max_steps: int = MAX_STEPS) -> dict:
+    """The overlapped and the sequential training loop side by side, in one run: a warm-up episode
+    and a learning episode at each learning interval that `config`'s schedule reaches within 100
+    episodes, each timed in both loops, one after the other; and what 100 episodes cost each way."""
+    config = DDPGConfig() if config is None else config
+    with ReacherEnv(NUM_ARMS, seed=seed, max_steps=max_steps) as env:
+        warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
+        schedule = [config.learning_interval(e) for e in range(warmup_episodes, SOLVE_WINDOW)]
+        cases = {"warm-up": dataclasses.replace(config, warmup_steps=env.max_steps + 1)}
+        for interval in sorted(set(schedule)):
+            cases[f"learn every {interval}"] = dataclasses.replace(config, learn_every=interval, learn_slowdown=None,
+                                                                   warmup_steps=0)
+        rows = []
+        for name, case in cases.items():
+            seconds = {}
+            for overlap in (True, False):  # the same agent and arms each way, timed one after the other
+                env.reset(seed=seed)
+                seconds[overlap] = _episode_seconds(env, DDPGAgent.for_env(env, case, seed=seed), overlap)
+            rows.append({"episode": name, "overlapped_seconds": seconds[True], "sequential_seconds": seconds[False],
+                         "ratio": seconds[True] / seconds[False]})
+        start = time.perf_counter()
+        with EnvWorker(env) as worker:
+            worker.reset()
+        worker_start = time.perf_counter() - start
+    cost = {row["episode"]: row for row in rows}
+    scale = MAX_STEPS / max_steps
+    totals = {}
+    for loop in ("overlapped", "sequential"):
+        seconds = warmup_episodes * cost["warm-up"][f"{loop}_seconds"] + sum(
+            cost[f"learn every {i}"][f"{loop}_seconds"] for i in schedule)
+        totals[loop] = scale * seconds + (worker_start if loop == "overlapped" else 0.0)
+    return {"episodes": rows, "worker_start_seconds": worker_start,
+            "overlapped_minutes_for_100_episodes": totals["overlapped"] / 60,
+            "sequential_minutes_for_100_episodes": totals["sequential"] / 60,
+            "ratio_for_100_episodes": totals["overlapped"] / totals["sequential"],
+            "torch_threads": {"overlapped": learner_threads(True), "sequential": learner_threads(False)}}
 
 
 SCALING_ARMS = (1, 5, 20, 50, 100)  # the arm counts of `bench`'s scaling table
@@ -3080,7 +3166,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
     _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
     history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, num_arms=arms, overlap=not args.no_overlap,
                           config=dataclasses.asdict(config),
-                          torch_threads=torch.get_num_threads(), resumed=bool(args.resume),
+                          torch_threads=learner_threads(not args.no_overlap), resumed=bool(args.resume),
                           command=" ".join(["python reacher_lib.py", *args.argv]))
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
     episodes = len(history.episode_scores)
@@ -3163,6 +3249,7 @@ def _cmd_bench(args: argparse.Namespace) -> None:
     result = {"environment": benchmark_environment(args.arms, args.steps, args.repeats),
               "learner": benchmark_learner(repeats=args.repeats),
               "training": benchmark_training(),
+              "loops": benchmark_loops(),
               "scaling": benchmark_scaling(tuple(args.scaling))}
     if args.plot:
         ax = plot_scaling(result["scaling"])
@@ -3177,6 +3264,8 @@ def _cmd_bench(args: argparse.Namespace) -> None:
           f"   {env['episode_seconds']:.2f} s per 1000-step episode")
     print(f"  bare PyBullet: {env['bare_physics_steps_per_second']:8.0f} physics steps/s;"
           f" the environment takes {env['env_over_bare']:.2f}x the bare physics time")
+    print(f"  bare PyBullet reading and writing back every joint's state (the speed cap's floor):"
+          f" {env['round_trip_over_bare']:.2f}x")
     print(f"learner, default DDPGConfig, {learner['torch_threads']} torch threads:")
     print(f"  {learner['updates_per_second']:8.0f} updates/s ({learner['update_ms']:.2f} ms each, of which"
           f" sampling the batch {learner['sample_ms']:.2f} ms);  act for 20 arms {learner['act_ms']:.3f} ms")
@@ -3188,6 +3277,17 @@ def _cmd_bench(args: argparse.Namespace) -> None:
               f" learn {part['learn_seconds']:.2f} ({part['updates']} updates)")
     print(f"  100 episodes: {split['minutes_for_100_episodes']:.1f} min, {split['updates_for_100_episodes']:,} updates,"
           f" physics {100 * split['physics_share_for_100_episodes']:.0f} % of the time")
+    loops = result["loops"]
+    threads = loops["torch_threads"]
+    print(f"the two training loops, default DDPGConfig, seconds per episode (torch threads: overlapped"
+          f" {threads['overlapped']}, sequential {threads['sequential']}):")
+    print("  episode              overlapped   sequential   ratio")
+    for row in loops["episodes"]:
+        print(f"  {row['episode']:18s}   {row['overlapped_seconds']:10.2f}   {row['sequential_seconds']:10.2f}"
+              f"   {row['ratio']:5.2f}")
+    print(f"  100 episodes: overlapped {loops['overlapped_minutes_for_100_episodes']:.1f} min (worker start"
+          f" {loops['worker_start_seconds']:.1f} s), sequential {loops['sequential_minutes_for_100_episodes']:.1f} min:"
+          f" {loops['ratio_for_100_episodes']:.2f}x")
     print("scaling, seconds per 1000-step episode:")
     print("   arms   environment   learner   arm-steps/s")
     for row in result["scaling"]:

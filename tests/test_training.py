@@ -286,6 +286,27 @@ def test_training_benchmark_splits_the_loop_and_leaves_the_agent_as_it_was():
     assert seconds["learn"] == pytest.approx(agent.learn_seconds) and seconds["physics"] == pytest.approx(env.step_seconds)
 
 
+def test_environment_benchmark_reports_the_env_the_bare_physics_and_the_round_trip_floor():
+    result = rl.benchmark_environment(num_arms=2, steps=10, repeats=1)
+    assert result["num_arms"] == 2 and result["steps"] == 10
+    for key in ("env_steps_per_second", "bare_physics_steps_per_second", "env_over_bare", "round_trip_over_bare"):
+        assert result[key] > 0, key
+
+
+def test_loops_benchmark_times_each_interval_both_ways_and_restores_torch_threads():
+    config = rl.DDPGConfig(warmup_steps=40, batch_size=16, actor_hidden=(16, 16), critic_hidden=(16, 16))
+    threads = torch.get_num_threads()
+    result = rl.benchmark_loops(config, max_steps=40)
+    assert [row["episode"] for row in result["episodes"]] == [
+        "warm-up", "learn every 1", "learn every 2", "learn every 4", "learn every 8"]  # slowdown every 30 episodes
+    for row in result["episodes"]:
+        assert row["overlapped_seconds"] > 0 and row["sequential_seconds"] > 0
+        assert row["ratio"] == pytest.approx(row["overlapped_seconds"] / row["sequential_seconds"])
+    assert result["worker_start_seconds"] > 0 and result["ratio_for_100_episodes"] > 0
+    assert torch.get_num_threads() == threads == result["torch_threads"]["sequential"]
+    assert result["torch_threads"]["overlapped"] == rl.learner_threads(True) <= threads
+
+
 def test_scaling_benchmark_has_a_row_per_arm_count_and_plots():
     rows = rl.benchmark_scaling((1, 3), steps=10)
     assert [r["num_arms"] for r in rows] == [1, 3]
