@@ -36,6 +36,7 @@ import json
 import math
 import os
 import pickle
+import select
 import subprocess
 import sys
 import tempfile
@@ -2171,22 +2172,52 @@ class TrainingHistory:
 # -- the overlapped loop: the physics in a second process ------------------------------------------
 
 
+_SPIN_SECONDS = 0.005  # how long the training process and its worker poll for the other's message before sleeping
+
+
+def _send_message(fd: int, message) -> None:
+    """Write one pickled message to a pipe, its length first: one system call, however it is read."""
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(len(data).to_bytes(8, "little") + data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _receive_message(fd: int, spin_seconds: float = 0.0):
+    """Read one message `_send_message` wrote; EOFError if the other end has closed.
+
+    `spin_seconds`: first poll the pipe for that long instead of sleeping in `read`. Waking a
+    sleeping process costs far more than a step's messages (about 0.4 ms a step, measured on a
+    2-core virtual machine), so a process that waits with a core of its own spins a little.
+    """
+    deadline = time.perf_counter() + spin_seconds
+    while not select.select([fd], [], [], 0)[0] and time.perf_counter() < deadline:
+        pass
+
+    def exactly(count: int) -> bytes:
+        parts = []
+        while count:
+            part = os.read(fd, count)
+            if not part:
+                raise EOFError("the pipe closed")
+            parts.append(part)
+            count -= len(part)
+        return b"".join(parts)
+
+    return pickle.loads(exactly(int.from_bytes(exactly(8), "little")))
+
+
 def _env_worker() -> None:
     """The worker process (`EnvWorker`): makes the environment it is sent, then resets and steps it
-    as the training process asks, reading requests from stdin and answering on stdout (pickles).
+    as the training process asks, reading requests from stdin and answering on stdout.
 
     Every request gets one reply: ("ok", result, seconds spent in env.step so far) or ("error",
     the exception, ...). It ends on "close" (replying with its generator) or when stdin closes.
     """
-    inbox, outbox = sys.stdin.buffer, os.fdopen(os.dup(1), "wb")
+    inbox, outbox = 0, os.dup(1)
     os.dup2(2, 1)  # anything C code prints goes to stderr, not into the replies
-
-    def reply(*message) -> None:
-        pickle.dump(message, outbox, protocol=pickle.HIGHEST_PROTOCOL)
-        outbox.flush()
-
     try:
-        state = pickle.load(inbox)
+        state = _receive_message(inbox)
     except EOFError:
         return
     env = ReacherEnv.__new__(ReacherEnv)
@@ -2194,17 +2225,17 @@ def _env_worker() -> None:
     with env:
         while True:
             try:
-                command, value = pickle.load(inbox)
+                command, value = _receive_message(inbox, spin_seconds=_SPIN_SECONDS)
             except EOFError:  # the training process has gone
                 return
             if command == "close":
-                return reply("ok", env.np_random, env.step_seconds)
+                return _send_message(outbox, ("ok", env.np_random, env.step_seconds))
             try:
                 result = env.reset(seed=value)[0] if command == "reset" else env.step(value)[:4]
             except Exception as exc:  # noqa: BLE001 (raised again in the training process)
-                reply("error", exc, env.step_seconds)
+                _send_message(outbox, ("error", exc, env.step_seconds))
             else:
-                reply("ok", result, env.step_seconds)
+                _send_message(outbox, ("ok", result, env.step_seconds))
 
 
 class EnvWorker:
@@ -2225,12 +2256,14 @@ class EnvWorker:
         if env.render_mode == "human":
             raise ValueError("overlap=True steps a copy of the environment in another process, where no window"
                              " can show it: train a human-rendered environment with overlap=False")
-        here = os.path.dirname(os.path.abspath(__file__))
-        code = ("import signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); sys.path.insert(0, sys.argv[1]);"
-                " import reacher_lib; reacher_lib._env_worker()")
+        # this very file, whatever its name and wherever it is (a learner's copy, a renamed one)
+        code = ("import signal, sys, importlib.util as u; signal.signal(signal.SIGINT, signal.SIG_IGN);"
+                " spec = u.spec_from_file_location('reacher_lib', sys.argv[1]); module = u.module_from_spec(spec);"
+                " sys.modules['reacher_lib'] = module; spec.loader.exec_module(module); module._env_worker()")
+        here = os.path.abspath(__file__)
         # its own session: Ctrl-C at a terminal is the training process's to handle, and it closes us
         self.process = subprocess.Popen([sys.executable, "-c", code, here], stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, start_new_session=os.name == "posix")
+                                        stdout=subprocess.PIPE, bufsize=0, start_new_session=os.name == "posix")
         self.num_arms, self.max_steps = env.num_arms, env.max_steps
         self.step_seconds = 0.0  # the worker's time in env.step: the physics' share of the run
         self.np_random: np.random.Generator | None = None  # the copy's generator, once closed
@@ -2240,8 +2273,7 @@ class EnvWorker:
 
     def _write(self, message) -> None:
         try:
-            pickle.dump(message, self.process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
-            self.process.stdin.flush()
+            _send_message(self.process.stdin.fileno(), message)
         except (BrokenPipeError, ConnectionError, OSError):
             raise self._died() from None
 
@@ -2253,7 +2285,7 @@ class EnvWorker:
 
     def _receive(self):
         try:
-            status, result, self.step_seconds = pickle.load(self.process.stdout)
+            status, result, self.step_seconds = _receive_message(self.process.stdout.fileno(), _SPIN_SECONDS)
         except (EOFError, ConnectionError, pickle.UnpicklingError):
             self._waiting = 0
             raise self._died() from None
