@@ -2139,11 +2139,13 @@ class TrainingHistory:
     interrupted: bool = False
     """True if training stopped at Ctrl-C."""
     physics_seconds: float = 0.0
-    """The part of wall_seconds spent in the environment's `step` (over every run when resumed)."""
+    """Time spent in the environment's `step` (over every run when resumed): a part of
+    wall_seconds, or with `overlap` the worker's busy time, which ran alongside the learning."""
     window: int = SOLVE_WINDOW
     """The number of episodes the solve criterion averages."""
     peak_memory_mib: float | None = None
-    """The training process's peak resident memory, MiB (None where the OS does not say)."""
+    """The training process's peak resident memory plus its physics worker's, MiB (None where the
+    OS does not say)."""
 
     def write_csv(self, path: str | os.PathLike) -> None:
         """One row per episode: its number, score, window mean and every arm's score."""
@@ -2525,13 +2527,15 @@ def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
 
 
 def _peak_memory_mib() -> float | None:
-    """This process's peak resident memory so far, in MiB (None where the OS does not say)."""
+    """This process's peak resident memory so far plus that of the largest child process it has
+    waited for (the overlapped loop's worker, once it has ended), in MiB; None where the OS does
+    not say."""
     try:
         import resource
     except ImportError:  # Windows
         return None
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
-    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)
+    peak = sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)  # KiB on Linux, bytes on macOS
 
 
 # ---------------------------------------------------------------------------
