@@ -2193,8 +2193,9 @@ def _receive_message(fd: int, spin_seconds: float = 0.0):
     2-core virtual machine), so a process that waits with a core of its own spins a little.
     """
     deadline = time.perf_counter() + spin_seconds
-    while not select.select([fd], [], [], 0)[0] and time.perf_counter() < deadline:
-        pass
+    if os.name != "nt":  # Windows' select takes sockets only: there it sleeps at once
+        while time.perf_counter() < deadline and not select.select([fd], [], [], 0)[0]:
+            pass
 
     def exactly(count: int) -> bytes:
         parts = []
@@ -2304,6 +2305,8 @@ class EnvWorker:
                             " overlap=False runs the physics in this process")
 
     def reset(self, seed: int | None = None) -> np.ndarray:
+        while self._waiting:  # the step of an episode left unfinished
+            self._receive()
         self._send("reset", seed)
         return self._receive()
 
@@ -2372,7 +2375,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     while this one learns: the arms take step t + 1 while the agent stores step t and does the
     updates it schedules, so the action for step t + 1 comes from the networks as they were
     before those updates. The order of every draw is fixed, so the same seeds give the same run.
-    `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it. With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
+    `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it.
+
+    With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
     episodes, at the end, and at Ctrl-C (which stops cleanly and returns what there is);
     `resume=True` continues from that file. A NaN or inf loss stops training with a RuntimeError
     and leaves the last good checkpoint in place.

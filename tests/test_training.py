@@ -163,6 +163,15 @@ def test_a_dead_worker_is_a_clear_error_not_a_hang():
             fresh.step_wait()
 
 
+def test_an_episode_left_unfinished_does_not_confuse_the_workers_next_reply():
+    env, _ = quick_setup()
+    with rl.EnvWorker(env) as worker:
+        steps = worker.rollout(lambda obs: np.full((2, 4), 0.5), seed=5)
+        next(steps), next(steps)  # the third step is under way when the episode is dropped
+        obs = worker.reset(seed=5)
+    np.testing.assert_array_equal(obs, env.reset(seed=5)[0])
+
+
 def test_checkpoint_and_resume_continue_the_run(tmp_path):
     path = tmp_path / "run.pt"
     env, agent = quick_setup()
