@@ -3384,7 +3384,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--seed", type=int, default=0)
     train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES)
     train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
-                           f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms")
+                           f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
+                           " arm learns far more slowly; the best settings measured for it are --set"
+                           " noise_decay=0.9985 --set warmup_steps=20000 (the README's results)")
     train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
                            "scores.png and summary.json (default: runs/train)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")

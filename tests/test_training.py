@@ -1,5 +1,7 @@
 """The solve criterion, the training loop, checkpoints, evaluation and pictures."""
 
+import types
+
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -226,6 +228,10 @@ def test_train_rejects_a_mismatched_agent_and_bad_arguments(tmp_path):
         rl.train(env, agent, max_episodes=0)
     with pytest.raises(ValueError, match="resume"):
         rl.train(env, agent, max_episodes=1, resume=True)
+    with pytest.raises(ValueError, match="overlap"):
+        rl.train(env, agent, max_episodes=1, overlap="yes")
+    with pytest.raises(ValueError, match="overlap=False"):  # a window cannot show another process's arms
+        rl.EnvWorker(types.SimpleNamespace(render_mode="human"))
     agent_only = tmp_path / "agent.pt"
     agent.save(agent_only)
     with pytest.raises(ValueError, match="not a training run"):
