@@ -1627,6 +1627,13 @@ class DDPGConfig:
         return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2 ** (episode // self.learn_slowdown)))
 
 
+#: The best settings measured for one arm (`DDPGConfig(**ONE_ARM_SETTINGS)`, `train --arms 1 --set ...`):
+#: a warm-up of 20,000 random transitions, as 20 arms' one warm-up episode gives, and the noise's
+#: decay per episode stretched so that sigma falls per transition about as it does with 20 arms.
+#: With the 20-arm defaults one arm scored 2.4 over episodes 281-300; with these, 4.0 (the README).
+ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000}
+
+
 class DDPGAgent:
     """Deep Deterministic Policy Gradient for many arms that share one actor, one critic and one buffer.
 
