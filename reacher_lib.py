@@ -1630,7 +1630,8 @@ class DDPGConfig:
 #: The best settings measured for one arm (`DDPGConfig(**ONE_ARM_SETTINGS)`, `train --arms 1 --set ...`):
 #: a warm-up of 20,000 random transitions, as 20 arms' one warm-up episode gives, and the noise's
 #: decay per episode stretched so that sigma falls per transition about as it does with 20 arms.
-#: With the 20-arm defaults one arm scored 2.4 over episodes 281-300; with these, 4.0 (the README).
+#: With the 20-arm defaults one arm scored 2.4 over episodes 281-300; with these, 4.0, and it solved at
+#: episodes 1026, 1198 and 1631 on seeds 0, 1, 2, in about 21 minutes each (the README's results).
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000}
 
 
