@@ -2275,7 +2275,6 @@ class EnvWorker:
         # its own session: Ctrl-C at a terminal is the training process's to handle, and it closes us
         self.process = subprocess.Popen([sys.executable, "-c", code, here], stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, bufsize=0, start_new_session=os.name == "posix")
-        self.num_arms, self.max_steps = env.num_arms, env.max_steps
         self.step_seconds = 0.0  # the worker's time in env.step: the physics' share of the run
         self.np_random: np.random.Generator | None = None  # the copy's generator, once closed
         self._waiting = 0  # requests sent whose replies have not been read
