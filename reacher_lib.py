@@ -102,6 +102,7 @@ OBSERVATION_LAYOUT: dict[str, slice] = {
     "goal_speed": slice(32, 33),  # degrees per physics step, signed
 }
 SEGMENT_FIELDS = ("position", "quaternion", "angular_velocity", "velocity")  # each segment's 13 floats
+OBSERVATIONS = ("ours", "original")  # ReacherEnv(observation=...): our axes and live hand, or the original's numbers
 
 #: A typical size of each observation entry, in layout order: positions ~10, speeds ~20, turn
 #: rates ~5, quaternions and the goal speed ~1. Divided by it, a network's inputs are of about unit
@@ -140,7 +141,9 @@ RENDER_MODES = (None, "rgb_array", "human")  # "human" opens PyBullet's window
 ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fewer than 128 joints
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
 #: Version of the arm's dynamics. Checkpoints record it; one trained on another version is refused.
-DYNAMICS_VERSION = 1
+#: 0: the first arm; 1: the original's masses, spans, pose, drag and a speed cap after the step;
+#: 2: the speed cap where PhysX applies it, before the joints (`_solver_torques`).
+DYNAMICS_VERSION = 2
 # Each two-axis joint is two hinges joined by a gimbal ring, which the original does not have: as
 # light as PyBullet's solver allows, so that it changes nothing measurable.
 _RING_MASS = 1e-3
@@ -269,8 +272,11 @@ class ReacherEnv:
         goal_speed: float = GOAL_SPEED,
         render_mode: str | None = None,
         max_steps: int = MAX_STEPS,
+        observation: str = "ours",
     ) -> None:
         self.num_arms = _check_positive_int(num_arms, "num_arms")
+        _check_choice(observation, "observation", OBSERVATIONS)
+        self.observation = observation
         self.goal_radius = _check_goal_radius(goal_radius)
         self.goal_speed = goal_speed  # checked by its setter
         _check_choice(render_mode, "render_mode", RENDER_MODES)
@@ -310,7 +316,8 @@ class ReacherEnv:
         """What a copy in another process needs (pickle, `EnvWorker`): the settings and the generator.
         A copy has its own PyBullet world and starts before its first reset."""
         return {"num_arms": self.num_arms, "goal_radius": self.goal_radius, "goal_speed": self.goal_speed,
-                "render_mode": self.render_mode, "max_steps": self.max_steps, "np_random": self.np_random}
+                "render_mode": self.render_mode, "max_steps": self.max_steps, "observation": self.observation,
+                "np_random": self.np_random}
 
     def __setstate__(self, state: dict) -> None:
         settings = dict(state)
@@ -380,7 +387,7 @@ class ReacherEnv:
             pb.changeDynamics(body, link, localInertiaDiagonal=np.broadcast_to(inertia, 3).tolist(),
                               physicsClientId=c)
         # PyBullet's own drag on a multibody is quadratic in the speed; the original's is linear, so
-        # it is switched off here and applied as a torque on each body (`_body_torques`).
+        # it is switched off here and applied as a torque on each body (`_solver_torques`).
         pb.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
         # Joints come with a velocity motor that would brake them; switch it off for torque control.
         pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * count, physicsClientId=c)
@@ -421,20 +428,19 @@ class ReacherEnv:
         if self._steps >= self.max_steps:
             raise RuntimeError(f"the episode ended after {self.max_steps} steps: call reset() to start another")
         actions = MAX_TORQUE * np.clip(self._check_actions(actions), -1.0, 1.0)
-        pushes = _body_torques(self._frames, self._qd, actions)
+        if self.observation == "original":
+            actions = -actions  # Unity's torque (x, 0, z) is (-x, -z, 0) in our axes
+        pushes = _action_torques(actions)
         substeps = PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
         for k in range(substeps):
-            # The original pushes each body about the world's axes on every physics step, so the
-            # map to joint torques follows the pose; PyBullet clears torques after each step.
-            self._write_torques(_joint_torques(self._frames, *pushes))
+            # The original pushes each body about the world's axes on every physics step, and PhysX
+            # clamps each body's turn before its joints answer: both follow the pose, physics step
+            # by physics step. PyBullet clears the torques after each step.
+            self._write_torques(_joint_torques(self._frames, *_solver_torques(self._frames, self._qd, pushes)))
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
             self._frames = _arm_frames(self._q)
-            capped = _capped(self._qd, self._frames)
-            if capped is not None:
-                self._qd = capped
-                self._write_joint_states()
             hands[k] = _hand_positions(self._frames)
         self._physics_steps += substeps
         self._steps += 1
@@ -450,21 +456,20 @@ class ReacherEnv:
         self.step_seconds += time.perf_counter() - start
         return obs, reward, terminated, truncated, {"goal_distance": distance[-1]}
 
-    def bare_physics_step(self, joint_torques: np.ndarray, state_round_trip: bool = False) -> None:
+    def bare_physics_step(self, joint_torques: np.ndarray, read_state: bool = False) -> None:
         """Set joint torques (num_arms, 4) and advance PyBullet one physics step, and nothing else:
-        no drag, speed cap, state read, reward or observation. The cost any torque-driven PyBullet
-        simulation of these bodies must pay, for the benchmark; `reset()` before using `step` again.
+        no drag, speed cap, reward or observation. The cost any torque-driven PyBullet simulation of
+        these bodies must pay, for the benchmark; `reset()` before using `step` again.
 
-        With `state_round_trip`, also read every joint's state and write it back, as the speed cap
-        must on a physics step where an arm is over it: the floor under any capped simulation
-        through PyBullet's Python calls, before any arithmetic of its own."""
+        With `read_state`, also read every joint's state, as the speed cap must after every
+        physics step (it needs each body's turn): the floor under any capped simulation through
+        PyBullet's Python calls, before any arithmetic of its own."""
         self._check_open()
         self._steps = None  # the arms' model no longer matches the bodies
         self._write_torques(np.asarray(joint_torques, dtype=np.float64))
         pb.stepSimulation(physicsClientId=self._client)
-        if state_round_trip:
+        if read_state:
             self._read_joint_states()
-            self._write_joint_states()
 
     def torque_map(self) -> np.ndarray:
         """(num_arms, 4, 4) matrices B with joint torques = MAX_TORQUE * B @ action, for the current pose.
@@ -515,19 +520,38 @@ class ReacherEnv:
     def _observe(self) -> np.ndarray:
         """The (num_arms, 33) float32 observation, laid out as OBSERVATION_LAYOUT says."""
         L = OBSERVATION_LAYOUT
+        original = self.observation == "original"
         obs = np.empty((self.num_arms, self.observation_size), dtype=np.float32)
-        for segment, fields in zip(("upper", "forearm"), _segment_states(self._q, self._qd, self._frames)):
+        rest_turn = -UNITY_HALF_TURN if original else math.pi
+        for segment, fields in zip(("upper", "forearm"), _segment_states(self._q, self._qd, self._frames, rest_turn)):
             for name, value in zip(SEGMENT_FIELDS, fields):
                 obs[:, L[f"{segment}_{name}"]] = value
         obs[:, L["goal_position"]] = self._goal_path[self._physics_steps]
         obs[:, L["hand_position"]] = _hand_positions(self._frames)
         obs[:, L["goal_speed"]] = self._goal_rate[:, None]
-        return obs
+        return _in_unity_axes(obs) if original else obs
 
     def joint_states(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint angles (rad) and speeds (rad/s), each (num_arms, 4) in action order: the arms' model."""
         self._check_open()
         return self._q.copy(), self._qd.copy()
+
+    def set_joint_states(self, q, qd) -> np.ndarray:
+        """Put the arms at joint angles `q` and speeds `qd`, each (num_arms, 4) in action order, in
+        the episode under way (the goals go on); return the observation there. For experiments:
+        what one push does from a chosen pose."""
+        self._check_open()
+        if self._steps is None:
+            raise RuntimeError("call reset() before set_joint_states()")
+        expected = (self.num_arms, 4)
+        q, qd = (np.asarray(x, dtype=np.float64) for x in (q, qd))
+        if q.shape != expected or qd.shape != expected or not (np.isfinite(q).all() and np.isfinite(qd).all()):
+            raise ValueError(f"q and qd must be finite arrays of shape {expected} (arms, joints), "
+                             f"got {q.shape} and {qd.shape}")
+        self._q, self._qd = q.copy(), qd.copy()
+        self._frames = _arm_frames(self._q)
+        self._write_joint_states()
+        return self._observe()
 
     def segment_dynamics(self) -> dict[str, dict[str, object]]:
         """Mass, centre of mass (distance from the segment's joint) and inertia diagonal about it
@@ -679,22 +703,44 @@ def _spins(frames: _ArmFrames, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return upper, upper + qd[:, 2] * a2 + qd[:, 3] * a3
 
 
-def _body_torques(frames: _ArmFrames, qd: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World torques (3, n) on the upper segment and on the forearm: the actions (n, 4: about x
-    and y on the upper segment, then on the forearm, already times MAX_TORQUE) plus the original's
-    angular drag.
-
-    Unity's angular drag scales each body's angular velocity by 1 - 0.05 dt per physics step, after
-    which the joint solver carries the bodies on together; to first order in dt that is the torque
-    -0.05 I w on each body. It is taken at the start of a step and held for its 4 physics steps,
-    like the action: over 0.08 s the drag changes by far less than its own small size.
-    """
-    upper, forearm = np.zeros((3, len(qd))), np.zeros((3, len(qd)))
+def _action_torques(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World torques (3, n) on the upper segment and on the forearm for actions (n, 4), already
+    times MAX_TORQUE: about the world's x and y, entries 0-1 on the upper segment, 2-3 on the forearm."""
+    upper, forearm = np.zeros((3, len(actions))), np.zeros((3, len(actions)))
     upper[:2], forearm[:2] = actions[:, :2].T, actions[:, 2:].T
-    for torque, spin, z, inertia in zip((upper, forearm), _spins(frames, qd), (frames.upper_z, frames.forearm_z),
-                                        (UPPER_INERTIA, FOREARM_INERTIA)):
-        torque -= ANGULAR_DRAG * (inertia[0] * spin + (inertia[2] - inertia[0]) * (z * spin).sum(axis=0) * z)
     return upper, forearm
+
+
+def _solver_torques(frames: _ArmFrames, qd: np.ndarray, pushes: tuple[np.ndarray, np.ndarray]
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """World torques (3, n) on the two bodies that carry one physics step out in PhysX's order.
+
+    PhysX first moves each body as if it were free (its unconstrained velocity): the push through
+    the body's world inertia tensor, then the angular drag, then the speed cap on the whole vector,
+
+        u = clamp_7((w + dt I^-1 push) (1 - 0.05 dt)),
+
+    and only then lets the joint solver project the bodies' velocities onto the motions the joints
+    allow (qd = M^-1 J^T Mb u: the kinetic-energy projection). A body's inertia along its long
+    axis is 15-30 times smaller than across it, so a push with a part along a tilted segment spins
+    it up along its axis first; the clamp then shortens the whole turn, swing included, and the
+    joint takes out the spin it locks: the swing has lost speed.
+
+    The torque I (u - w) / dt takes a body from w to u in one step; PyBullet's joints then answer it
+    with the same projection (its step is qd + dt M^-1 J^T torque, the projection's first order).
+    Below the cap it is the push less the drag torque 0.05 I w.
+    """
+    out = []
+    for push, w, z, inertia in zip(pushes, _spins(frames, qd), (frames.upper_z, frames.forearm_z),
+                                   (UPPER_INERTIA, FOREARM_INERTIA)):
+        across, along = inertia[0], inertia[2]  # I = across * 1 + (along - across) z z^T in the world
+        u = w + PHYSICS_DT * (push / across + (1 / along - 1 / across) * (z * push).sum(axis=0) * z)
+        u *= 1.0 - ANGULAR_DRAG * PHYSICS_DT
+        speed2 = (u * u).sum(axis=0)
+        u *= np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / np.maximum(speed2, 1e-300)))
+        change = u - w
+        out.append((across * change + (along - across) * (z * change).sum(axis=0) * z) / PHYSICS_DT)
+    return out[0], out[1]
 
 
 def _joint_torques(frames: _ArmFrames, upper: np.ndarray, forearm: np.ndarray) -> np.ndarray:
@@ -719,40 +765,6 @@ def _torque_map(q: np.ndarray) -> np.ndarray:
     return np.stack(columns, axis=-1)
 
 
-def _capped(qd: np.ndarray, frames: _ArmFrames) -> np.ndarray | None:
-    """Joint speeds (n, 4) with each segment's world angular speed capped at 7 rad/s, or None if
-    no segment is over the cap.
-
-    Unity (PhysX) shortens each body's angular velocity to 7 rad/s after the physics step. Here
-    the joints hold the state: the shoulder's speeds follow the upper segment's exactly; the
-    elbow's are the forearm's new turn relative to the upper segment, projected onto the elbow's
-    two axes (the part they cannot hold is the locked twist), and shortened further in the rare
-    case that the projection leaves the forearm above the cap. The work is done in the upper
-    segment's hinge frame, where world x reads (c1, 0, s1), the shoulder's second axis (0, 1, 0)
-    and the elbow's axes (1, 0, 0) and (0, c2, s2): it needs only q1 and q2.
-    """
-    cap2, (w0, w1, w2, w3) = MAX_ANGULAR_SPEED**2, qd.T
-    c1, c2, s1, s2 = frames.cos[1], frames.cos[2], frames.sin[1], frames.sin[2]
-    fx, fy, fz = w0 * c1 + w2, w1 + w3 * c2, w0 * s1 + w3 * s2  # the forearm's turn; the upper's is (w0 c1, w1, w0 s1)
-    upper2, forearm2 = w0 * w0 + w1 * w1, fx * fx + fy * fy + fz * fz
-    if upper2.max() <= cap2 and forearm2.max() <= cap2:
-        return None
-    k_upper = np.sqrt(np.minimum(1.0, cap2 / np.maximum(upper2, 1e-24)))
-    k_forearm = np.sqrt(np.minimum(1.0, cap2 / np.maximum(forearm2, 1e-24)))
-    ux, uy, uz = k_upper * w0 * c1, k_upper * w1, k_upper * w0 * s1
-    dx, dy, dz = k_forearm * fx - ux, k_forearm * fy - uy, k_forearm * fz - uz
-    elbow_1, elbow_2 = dx, dy * c2 + dz * s2  # the turn the elbow can hold, along (1, 0, 0) and (0, c2, s2)
-    # |upper + t turn| = cap where t = 1 is too fast; |upper| <= cap, so such a t in (0, 1) exists
-    a = elbow_1 * elbow_1 + elbow_2 * elbow_2
-    b = 2 * (ux * elbow_1 + (uy * c2 + uz * s2) * elbow_2)
-    rest = k_upper * k_upper * upper2 - cap2
-    over = a + b + rest > 0
-    if over.any():
-        t = (-b + np.sqrt(np.maximum(b * b - 4 * a * rest, 0.0))) / np.maximum(2 * a, 1e-24)
-        elbow_1, elbow_2 = (np.where(over, t * e, e) for e in (elbow_1, elbow_2))
-    return np.column_stack([w0 * k_upper, w1 * k_upper, elbow_1, elbow_2])
-
-
 def _quaternion_of_hinges(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Quaternions (n, 4), x y z w, of Rx(a) Ry(b)."""
     sa, ca, sb, cb = np.sin(a / 2), np.cos(a / 2), np.sin(b / 2), np.cos(b / 2)
@@ -765,19 +777,59 @@ def _quaternion_product(p: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.column_stack([(pw * rv + rw * pv + _cross(pv, rv)).T, pw * rw - (pv * rv).sum(axis=0)])
 
 
-def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames) -> tuple[tuple, tuple]:
+def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames, rest_turn: float = math.pi
+                    ) -> tuple[tuple, tuple]:
     """(position, quaternion, angular velocity, velocity) of the upper segment and of the forearm,
     in the observation's meaning (SEGMENT_FIELDS), each (n, 3) or (n, 4), positions relative to
-    the shoulder, velocities of the centres of mass."""
+    the shoulder, velocities of the centres of mass. A body is its hinge frame turned by
+    `rest_turn` about x: pi, or the original's float32 half turn."""
     spin_upper, spin_forearm = _spins(frames, qd)
     elbow = -UPPER_LENGTH * frames.upper_z
-    turn_upper = _quaternion_of_hinges(q[:, 0] + np.pi, -q[:, 1])  # K Rx(pi) = Rx(q0 + pi) Ry(-q1)
+    turn_upper = _quaternion_of_hinges(q[:, 0] + rest_turn, -q[:, 1])  # K Rx(t) = Rx(q0 + t) Ry(-q1)
     turn_forearm = _quaternion_product(turn_upper, _quaternion_of_hinges(q[:, 2], -q[:, 3]))
     upper = ((-UPPER_CENTRE * frames.upper_z).T, turn_upper, spin_upper.T,
              _cross(spin_upper, -UPPER_COM * frames.upper_z).T)
     forearm = ((elbow - FOREARM_CENTRE * frames.forearm_z).T, turn_forearm, spin_forearm.T,
                (_cross(spin_upper, elbow) - FOREARM_COM * _cross(spin_forearm, frames.forearm_z)).T)
     return upper, forearm
+
+
+#: The original's rest rotation, Unity's Quaternion.Euler(180, 0, 0) in float32: a turn of
+#: float32(pi) = pi + 8.7e-8, whose w reads -4.37e-08 in every course notebook's first observation.
+UNITY_HALF_TURN = float(np.float32(math.pi))
+
+
+def _unity_map() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index, sign and zero arrays (33,) that write our observation as the original's numbers.
+
+    Unity is y up and left-handed: a position or a velocity (x, y, z) of ours reads (x, z, y)
+    there; a turn reads as the mirrored turn with its sense reversed, so angular velocities read
+    (-x, -z, -y) and quaternions (x, y, z, w) read (-x, -z, -y, w). The goal turns from +x to +y
+    here, which mirrored is the original's other sense of turning: its speed changes sign.
+    """
+    kinds = {"quaternion": ([0, 2, 1, 3], [-1, -1, -1, 1]), "angular_velocity": ([0, 2, 1], [-1, -1, -1]),
+             "goal_speed": ([0], [-1])}
+    index, sign, zero = np.arange(33), np.ones(33, dtype=np.float32), np.zeros(33, dtype=np.float32)
+    for name, where in OBSERVATION_LAYOUT.items():
+        order, signs = next((kind for end, kind in kinds.items() if name.endswith(end)), ([0, 2, 1], [1, 1, 1]))
+        index[where] = where.start + np.array(order)
+        sign[where] = signs
+        if name.endswith("quaternion"):
+            zero[where.start + 1:where.start + 3] = -0.0  # where the original printed -0 (y, z at rest)
+    # + 0.0 turns the -0.0 that a sign flip leaves into 0.0; + -0.0 keeps a zero's sign
+    return index, sign, zero
+
+
+_UNITY_INDEX, _UNITY_SIGN, _UNITY_ZERO = _unity_map()
+UNITY_HAND = np.array([0.0, 1.0, 0.0], dtype=np.float32)  # the original's hand entry: its place on the forearm, constant
+
+
+def _in_unity_axes(obs: np.ndarray) -> np.ndarray:
+    """Observations (n, 33) of ours, quaternions already on the original's rest turn, as the
+    original returned them: Unity's axes, its goal sense and its constant hand entry."""
+    out = obs[:, _UNITY_INDEX] * _UNITY_SIGN + _UNITY_ZERO
+    out[:, OBSERVATION_LAYOUT["hand_position"]] = UNITY_HAND
+    return out
 
 
 def _wrap(angle: np.ndarray) -> np.ndarray:
@@ -1845,7 +1897,7 @@ class DDPGAgent:
                              " `python reacher_lib.py train`" if older else "not a reacher_lib DDPGAgent checkpoint")
         if state.get("dynamics", 0) != DYNAMICS_VERSION:
             raise ValueError(f"the checkpoint was trained on the Reacher's dynamics version {state.get('dynamics', 0)};"
-                             f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm): retrain"
+                             f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm, in PhysX's order): retrain"
                              " it with `python reacher_lib.py train`")
 
     def _check_state(self, state: dict) -> None:
@@ -2672,8 +2724,9 @@ class BrainParameters:
 class BrainInfo:
     """What the old `env.reset(...)[brain_name]` and `env.step(...)[brain_name]` returned.
 
-    vector_observations (n, 33) float32; rewards, local_done and max_reached are lists with one
-    entry per arm; `max_reached` says the episode ended at the time limit (always, here).
+    vector_observations (n, 33) float64 (of float32 values, as unityagents gave them); rewards,
+    local_done and max_reached are lists with one entry per arm; `max_reached` says the episode
+    ended at the time limit (always, here).
     """
 
     vector_observations: np.ndarray
@@ -2693,7 +2746,11 @@ class UnityEnvironment:
         env_info = env.reset(train_mode=True)[brain_name]
         env_info = env.step(actions)[brain_name]   # actions (20, 4), flat (80,), or a list
 
-    The old constructor's arguments are accepted; `seed` seeds the goals. After the episode's 1000th
+    It returns what the original returned, entry for entry (`ReacherEnv(observation="original")`):
+    Unity's axes (y up, left-handed), quaternions continuous from the rest value (1, -0, -0,
+    -4.37e-08), the hand entry the constant (0, 1, 0), the goal speed in the original's sense of
+    turning, and it takes actions in the original's sense, so that code and weights written for
+    the original run unchanged. The old constructor's arguments are accepted; `seed` seeds the goals. After the episode's 1000th
     step every `local_done` is True; a `step` after that starts a new episode, as Unity's agents
     did, though course loops call `reset` themselves. `num_agents` and `max_steps` are new.
     """
@@ -2705,7 +2762,7 @@ class UnityEnvironment:
             print(f"reacher_lib: no Unity binary is needed, {file_name!r} is ignored: the Reacher runs in PyBullet")
         if curriculum is not None:
             raise ValueError("curriculum files are not supported: the Reacher has no lessons")
-        self._env = ReacherEnv(num_agents, seed=seed, max_steps=max_steps)
+        self._env = ReacherEnv(num_agents, seed=seed, max_steps=max_steps, observation="original")
         self._agents = list(range(num_agents))
         self._previous = np.zeros((num_agents, ReacherEnv.action_size), dtype=np.float32)
         self._ended = True
@@ -2764,7 +2821,8 @@ class UnityEnvironment:
         return {BRAIN_NAME: self._info(obs, reward.tolist(), done.tolist(), truncated.tolist())}
 
     def _info(self, obs: np.ndarray, rewards: list, done: list, max_reached: list | None = None) -> BrainInfo:
-        return BrainInfo(obs, rewards, done, list(done) if max_reached is None else max_reached,
+        # unityagents made its arrays from protobuf's float32 values, as float64
+        return BrainInfo(obs.astype(np.float64), rewards, done, list(done) if max_reached is None else max_reached,
                          list(self._agents), self._previous.copy())
 
     def close(self) -> None:

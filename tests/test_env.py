@@ -254,21 +254,128 @@ def test_the_forearm_carries_the_hands_mass_as_unity_derives_it(env):
     assert forearm["inertia"][0] + forearm["centre_of_mass"] ** 2 == pytest.approx(23.70, abs=0.01)
 
 
-def test_no_segment_turns_faster_than_seven_radians_per_second_under_maximal_torques():
-    with rl.ReacherEnv(20, seed=0, max_steps=300) as env:
-        obs, _ = env.reset(seed=0)
-        L = rl.OBSERVATION_LAYOUT
-        signs = np.random.default_rng(0).choice([-1.0, 1.0], (20, 4))
-        fastest = 0.0
-        for t in range(300):
-            flip = np.where((t // np.array([7, 11, 5, 13])) % 2 == 0, 1.0, -1.0)  # bang-bang at full torque
-            obs = env.step(signs * flip)[0]
-            speeds = [np.linalg.norm(obs[:, L[name]], axis=1) for name in
-                      ("upper_angular_velocity", "forearm_angular_velocity")]
-            fastest = max(fastest, *(s.max() for s in speeds))
-        assert 6.9 < fastest <= 7.0 + 1e-3  # the cap is reached, and holds
-        _, qd = env.joint_states()
-        assert np.isfinite(qd).all()
+def _rotation(quaternion):
+    """The rotation matrix of a quaternion x y z w."""
+    x, y, z, w = quaternion
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+PARTS = (("upper", rl.UPPER_INERTIA), ("forearm", rl.FOREARM_INERTIA))
+
+
+def _bodies(probe, q, qd):
+    """Each body's (v, w) stacked (12,), and their world inertias, read from the observation at (q, qd)."""
+    L = rl.OBSERVATION_LAYOUT
+    o = probe.set_joint_states(q, qd)[0].astype(np.float64)
+    velocities = np.concatenate([np.r_[o[L[f"{p}_velocity"]], o[L[f"{p}_angular_velocity"]]] for p, _ in PARTS])
+    inertias = []
+    for name, inertia in PARTS:
+        R = _rotation(o[L[f"{name}_quaternion"]])
+        inertias.append(R @ np.diag(inertia) @ R.T)
+    return velocities, inertias
+
+
+def _jacobian(probe, q):
+    """(12, 4): joint speeds to the bodies' (v, w), one unit joint speed at a time."""
+    return np.column_stack([_bodies(probe, q, e[None])[0] for e in np.eye(4)])
+
+
+def _projected_speeds(probe, q, qd, action, cap):
+    """Joint speeds after one physics step in PhysX's order, worked out from the arm's observations
+    alone: each body's unconstrained velocity (push through its world inertia, gravity, drag), the
+    clamp of its turn to `cap`, then the kinetic-energy projection qd = M^-1 J^T Mb u."""
+    J = _jacobian(probe, q)
+    u, inertias = _bodies(probe, q, qd)
+    Mb = np.zeros((12, 12))
+    for k, (I, push) in enumerate(zip(inertias, (action[:2], action[2:]))):
+        Mb[6 * k:6 * k + 3, 6 * k:6 * k + 3], Mb[6 * k + 3:6 * k + 6, 6 * k + 3:6 * k + 6] = np.eye(3), I
+        u[6 * k + 2] -= 9.81 * rl.PHYSICS_DT
+        w = (u[6 * k + 3:6 * k + 6] + rl.PHYSICS_DT * np.linalg.solve(I, rl.MAX_TORQUE * np.r_[push, 0.0]))
+        w *= 1 - rl.ANGULAR_DRAG * rl.PHYSICS_DT
+        u[6 * k + 3:6 * k + 6] = w * min(1.0, cap / np.linalg.norm(w))
+    return np.linalg.solve(J.T @ Mb @ J, J.T @ Mb @ u)
+
+
+def _one_physics_step(monkeypatch, q, qd, action, cap=rl.MAX_ANGULAR_SPEED):
+    """Joint speeds after one physics step of a one-arm environment from (q, qd) under `action`."""
+    monkeypatch.setattr(rl, "PHYSICS_STEPS_PER_STEP", 1)
+    monkeypatch.setattr(rl, "MAX_ANGULAR_SPEED", cap)
+    with rl.ReacherEnv(1, seed=0, max_steps=5) as env:
+        env.reset(seed=0)
+        env.set_joint_states(q, qd)
+        env.step([action])
+        return env.joint_states()[1][0]
+
+
+FLAILING = (np.array([[0.3, 0.6, -0.4, 0.2]]), np.array([[4.0, 1.0, -2.0, 1.5]]), [1.0, -0.5, 0.3, 1.0])
+
+
+def test_the_speed_cap_acts_before_the_joints_as_the_exact_projection_predicts(monkeypatch):
+    # What the clamp changes in the joints' speeds is the exact projection's change,
+    # M^-1 J^T Mb (clamp(u) - u), with J and the inertias taken from the arm's own observations.
+    q, qd, action = FLAILING
+    capped, free = (_one_physics_step(monkeypatch, q, qd, action, cap) for cap in (7.0, np.inf))
+    monkeypatch.setattr(rl, "PHYSICS_STEPS_PER_STEP", 4)
+    with rl.ReacherEnv(1, seed=0) as probe:
+        probe.reset(seed=0)
+        predicted = _projected_speeds(probe, q, qd, action, 7.0) - _projected_speeds(probe, q, qd, action, np.inf)
+    assert np.abs(predicted).max() > 0.4  # the clamp matters here: half a radian per second at the elbow
+    np.testing.assert_allclose(capped - free, predicted, rtol=0.01, atol=2e-3)
+
+
+def test_without_the_cap_a_physics_step_is_pybullets_answer_to_the_pushes_and_the_drag(monkeypatch):
+    # The arm of dynamics version 1 with its cap taken out: PyBullet's joints answering the world
+    # torques (the action's push, less the drag 0.05 I w), each reaching a joint as J_w^T torque.
+    q, qd, action = FLAILING
+    free = _one_physics_step(monkeypatch, q, qd, action, cap=np.inf)
+    with rl.ReacherEnv(1, seed=0) as env:
+        env.reset(seed=0)
+        J = _jacobian(env, q)
+        w, inertias = _bodies(env, q, qd)
+        torques = np.concatenate([np.r_[0, 0, 0, rl.MAX_TORQUE * np.r_[push, 0.0] - rl.ANGULAR_DRAG * I @ w[6 * k + 3:6 * k + 6]]
+                                  for k, (I, push) in enumerate(zip(inertias, (action[:2], action[2:])))])
+        needed = env.inverse_dynamics(q, qd, (free - qd[0])[None] / rl.PHYSICS_DT)[0]
+    np.testing.assert_allclose(needed, J.T @ torques, rtol=0.01, atol=0.5)
+
+
+def test_a_push_along_a_tilted_segment_takes_speed_from_its_swing(monkeypatch):
+    # The upper segment swings about the world's x at 5 rad/s and is pushed about x, the swing's
+    # own direction, at full torque. Tilted, part of that push lies along the segment, where its
+    # inertia is 23 times smaller: the free body's spin along its axis uses up the 7 rad/s before
+    # the joint takes it out, and the swing slows. Hanging straight, nothing lies along it.
+    push = [1.0, 0.0, 0.0, 0.0]
+    for tilt, capped_slower in ((0.0, False), (0.6, True)):
+        q, qd = np.array([[0.0, tilt, 0.0, 0.0]]), np.array([[5.0, 0.0, 0.0, 0.0]])
+        capped, free = (_one_physics_step(monkeypatch, q, qd, push, cap)[0] for cap in (7.0, np.inf))
+        assert free > 5.1  # without the cap the push speeds the swing up
+        if capped_slower:
+            assert capped < 4.8
+        else:
+            assert capped == free
+
+
+def test_rest_and_a_gently_controlled_arm_never_meet_the_cap(monkeypatch):
+    runs = []
+    for cap in (7.0, np.inf):
+        monkeypatch.setattr(rl, "MAX_ANGULAR_SPEED", cap)
+        with rl.ReacherEnv(3, seed=0, max_steps=60) as env:
+            obs, _ = env.reset(seed=0)
+            obs = env.step(np.zeros((3, 4)))[0]
+            np.testing.assert_array_equal(env.joint_states()[1], 0.0)  # hanging at rest, it stays there
+            rng = np.random.default_rng(0)
+            runs.append([env.step(0.1 * rng.uniform(-1, 1, (3, 4)))[0] for _ in range(50)])
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_random_actions_score_as_on_the_original():
+    # The course's clip(randn) policy scored 0.063 - 0.149 on the original (six course notebooks);
+    # with the cap after the joints (dynamics version 1) it scored 0.67 here.
+    with rl.ReacherEnv(20, seed=0) as env:
+        rng = np.random.default_rng(0)
+        scores = rl.evaluate(env, lambda obs: np.clip(rng.standard_normal((20, 4)), -1, 1), episodes=3, seed=0)
+    assert 0.02 < scores.mean() < 0.3
 
 
 def test_scripted_controller_solves_the_task(env):

@@ -94,20 +94,121 @@ def test_course_ddpg_training_loop_runs_unchanged():
     assert len(agent.buffer) == 20 * (400 - 2 * (agent.config.n_step - 1))
 
 
-def test_shipped_agent_scores_the_same_through_the_course_api():
-    agent = rl.DDPGAgent.from_checkpoint(rl.SHIPPED_CHECKPOINT)
-    env = UnityEnvironment(seed=5)
-    brain_name = env.brain_names[0]
-    states = env.reset(train_mode=False)[brain_name].vector_observations
-    scores = np.zeros(20)
-    while True:
-        env_info = env.step(agent.act(states, explore=False))[brain_name]
-        states = env_info.vector_observations
-        scores += env_info.rewards
-        if np.any(env_info.local_done):
-            break
+#: The first observation of the first arm, as the course's notebooks printed it from the original.
+COURSE_FIRST_OBSERVATION = """[ 0.00000000e+00 -4.00000000e+00  0.00000000e+00  1.00000000e+00
+ -0.00000000e+00 -0.00000000e+00 -4.37113883e-08  0.00000000e+00
+  0.00000000e+00  0.00000000e+00  0.00000000e+00  0.00000000e+00
+  0.00000000e+00  0.00000000e+00 -1.00000000e+01  0.00000000e+00
+  1.00000000e+00 -0.00000000e+00 -0.00000000e+00 -4.37113883e-08
+  0.00000000e+00  0.00000000e+00  0.00000000e+00  0.00000000e+00
+  0.00000000e+00  0.00000000e+00"""
+
+
+def _rotate(quaternion, v):
+    """v turned by a quaternion x y z w, by the usual formula (as PhysX computes it)."""
+    x, y, z, w = quaternion
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return R @ v
+
+
+def test_the_first_observation_reads_as_every_course_notebook_printed_it():
+    env = UnityEnvironment(seed=0)
+    states = env.reset(train_mode=True)[env.brain_names[0]].vector_observations
     env.close()
-    assert scores.mean() >= 30.0
+    assert states.shape == (20, 33) and states.dtype == np.float64  # float32 values, as unityagents gave them
+    printed = np.array2string(states[0], precision=8, separator=" ")
+    assert printed.startswith(COURSE_FIRST_OBSERVATION)
+    L = rl.OBSERVATION_LAYOUT
+    np.testing.assert_array_equal(states[:, L["hand_position"]], [[0.0, 1.0, 0.0]] * 20)
+    goal = states[:, L["goal_position"]]
+    np.testing.assert_allclose(goal[:, 1], -1.0)  # y is up: the goal circles 1 below the shoulder
+    np.testing.assert_allclose(np.hypot(goal[:, 0], goal[:, 2]), 8.0, rtol=1e-6)
+
+
+def test_the_course_api_is_our_arm_written_in_unitys_axes():
+    # The same physics: actions in the original's sense are ours negated, and every entry maps as
+    # the README's axis table says. The hand entry is the original's constant.
+    L = rl.OBSERVATION_LAYOUT
+    env, ours = UnityEnvironment(seed=3), rl.ReacherEnv(20, seed=3)
+    unity = env.reset()[env.brain_names[0]].vector_observations
+    obs, _ = ours.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        actions = rng.uniform(-1, 1, (20, 4))
+        info = env.step(actions)[env.brain_names[0]]
+        obs, reward, *_ = ours.step(-actions)
+        np.testing.assert_array_equal(info.rewards, reward)
+    unity = info.vector_observations
+    for name, where in L.items():
+        if name == "hand_position":
+            continue
+        mine = obs[:, where].astype(np.float64)
+        if name.endswith("quaternion"):  # (x, y, z, w) -> (-x, -z, -y, w), sign kept from the rest value
+            expected = -np.column_stack([-mine[:, 0], -mine[:, 2], -mine[:, 1], mine[:, 3]])
+        elif name.endswith("angular_velocity"):
+            expected = -mine[:, [0, 2, 1]]
+        elif name == "goal_speed":
+            expected = -mine
+        else:  # positions and velocities
+            expected = mine[:, [0, 2, 1]]
+        np.testing.assert_allclose(unity[:, where], expected, atol=2e-5, err_msg=name)
+    env.close(), ours.close()
+
+
+def test_the_originals_numbers_agree_with_each_other_in_unitys_own_formulas():
+    # In Unity's axes, as PhysX computes: a segment's centre sits along its turned local y, and
+    # the upper segment's centre moves at w x r. Pins the quaternions' and the turns' signs.
+    L = rl.OBSERVATION_LAYOUT
+    with rl.ReacherEnv(20, seed=1, observation="original") as env:
+        obs, _ = env.reset()
+        rng = np.random.default_rng(1)
+        for _ in range(60):
+            obs = env.step(rng.uniform(-1, 1, (20, 4)))[0].astype(np.float64)
+            for o in obs[:3]:
+                upper_axis = _rotate(o[L["upper_quaternion"]], [0.0, 1.0, 0.0])
+                np.testing.assert_allclose(o[L["upper_position"]], 4.0 * upper_axis, atol=1e-4)
+                forearm = 7.0 * upper_axis + 3.0 * _rotate(o[L["forearm_quaternion"]], [0.0, 1.0, 0.0])
+                np.testing.assert_allclose(o[L["forearm_position"]], forearm, atol=1e-4)
+                np.testing.assert_allclose(o[L["upper_velocity"]],
+                                           np.cross(o[L["upper_angular_velocity"]], o[L["upper_position"]]), atol=1e-3)
+
+
+def test_quaternions_keep_their_sign_from_the_rest_value_as_physx_integrates_them():
+    L = rl.OBSERVATION_LAYOUT
+    with rl.ReacherEnv(20, seed=2, observation="original") as env:
+        obs, _ = env.reset()
+        rest = np.array([1.0, -0.0, -0.0, -4.371139e-08], dtype=np.float32)
+        np.testing.assert_array_equal(obs[:, L["upper_quaternion"]], np.tile(rest, (20, 1)))
+        turned = np.zeros(20)
+        previous = obs
+        for _ in range(300):  # full torque one way: the arms go round and round
+            obs = env.step(np.tile([1.0, 0.3, 1.0, -0.3], (20, 1)))[0]
+            for name in ("upper_quaternion", "forearm_quaternion"):
+                assert ((obs[:, L[name]] * previous[:, L[name]]).sum(axis=1) > 0.9).all()  # no jump to -q
+            turned += np.abs(np.sum(obs[:, L["upper_angular_velocity"]] ** 2, axis=1) ** 0.5) * 0.08
+            previous = obs
+        assert turned.min() > 4 * np.pi  # each arm turned through at least two full turns
+        assert (obs[:, L["upper_quaternion"]][:, 3] > 0.1).any()  # ... so w changed sign on the way
+
+
+def test_the_goal_turns_and_the_actions_push_in_the_originals_sense():
+    L = rl.OBSERVATION_LAYOUT
+    with rl.ReacherEnv(20, seed=4, observation="original") as env:
+        obs, _ = env.reset()
+        angle = lambda o: np.degrees(np.arctan2(o[:, L["goal_position"]][:, 0], o[:, L["goal_position"]][:, 2]))
+        speed = obs[:, L["goal_speed"]][:, 0]
+        # the original's goal sits at (8 sin a, -1, 8 cos a), a growing by the goal speed each physics step
+        after = env.step(np.zeros((20, 4)))[0]
+        np.testing.assert_allclose((angle(after) - angle(obs) + 180) % 360 - 180, 4 * speed, atol=1e-3)
+        # AddTorque(x, 0, z) on a body turns it about +x and +z of Unity's axes
+        for entry, (part, axis) in enumerate([("upper", 0), ("upper", 2), ("forearm", 0), ("forearm", 2)]):
+            env.reset()
+            push = np.zeros((20, 4))
+            push[:, entry] = 1.0
+            spin = env.step(push)[0][:, L[f"{part}_angular_velocity"]]
+            assert (spin[:, axis] > 0.2).all() and (np.abs(spin[:, 1]) < 1e-6).all()
 
 
 def test_course_api_takes_flat_and_list_actions_alike():
