@@ -130,6 +130,7 @@ MAX_TORQUE = 150.0  # N*units per unit of action, as in the original
 MAX_ANGULAR_SPEED = 7.0  # rad/s: Unity's default cap on each body's world angular speed
 ANGULAR_DRAG = 0.05  # Unity's angular drag: each physics step scales a body's angular velocity by 1 - 0.05 * dt
 PHYSICS_DT = 0.02  # seconds per physics step
+GRAVITY = 9.81
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 NUM_ARMS = 20  # the course's version of the task; the original also shipped one arm
@@ -186,15 +187,19 @@ def _segment_mass_properties(with_hand: bool) -> tuple[float, np.ndarray]:
 UPPER_COM, UPPER_INERTIA = _segment_mass_properties(with_hand=False)  # 4.0, (2.75, 2.75, 0.12)
 FOREARM_COM, FOREARM_INERTIA = _segment_mass_properties(with_hand=True)  # 4.45, (3.86, 3.86, 0.26)
 
-#: The largest size each observation entry can take, in layout order, from the arm's geometry and
-#: the speed cap (7 rad/s for each segment): segment centres 4 and 10 from the shoulder, the hand
-#: 13; centres of mass moving at up to 7 * 4 and 7 * 7 + 7 * 4.45. The last entry, the goal speed,
-#: is bounded by the environment's `goal_speed`. 1 % on top leaves room for rounding (a unit
-#: quaternion's entry can come out as 1.0000001). For Gymnasium's spaces.
+#: The largest size each observation entry can take, in layout order, from the arm's geometry
+#: and the speed cap: segment centres 4 and 10 from the shoulder, the hand 13. The cap bounds each
+#: body's turn before the joints answer, not after (PhysX's order): after a step a segment can
+#: turn faster than 7 rad/s (10.8 at most in stress runs of full random and bang-bang torques),
+#: so turns are bounded by twice the cap, and the centres of mass move at up to that times their
+#: reach (4, and 7 + 4.45). The last entry, the goal speed, is bounded by the environment's
+#: `goal_speed`. 1 % on top leaves room for rounding (a unit quaternion's entry can come out as
+#: 1.0000001). For Gymnasium's spaces.
+_TURN_BOUND = 2 * MAX_ANGULAR_SPEED
 OBSERVATION_BOUND = 1.01 * np.array(
-    [UPPER_CENTRE] * 3 + [1] * 4 + [MAX_ANGULAR_SPEED] * 3 + [MAX_ANGULAR_SPEED * UPPER_COM] * 3
-    + [UPPER_LENGTH + FOREARM_CENTRE] * 3 + [1] * 4 + [MAX_ANGULAR_SPEED] * 3
-    + [MAX_ANGULAR_SPEED * (UPPER_LENGTH + FOREARM_COM)] * 3
+    [UPPER_CENTRE] * 3 + [1] * 4 + [_TURN_BOUND] * 3 + [_TURN_BOUND * UPPER_COM] * 3
+    + [UPPER_LENGTH + FOREARM_CENTRE] * 3 + [1] * 4 + [_TURN_BOUND] * 3
+    + [_TURN_BOUND * (UPPER_LENGTH + FOREARM_COM)] * 3
     + [GOAL_ORBIT_RADIUS, GOAL_ORBIT_RADIUS, -GOAL_HEIGHT] + [UPPER_LENGTH + FOREARM_LENGTH] * 3 + [1],
     dtype=np.float32)
 
@@ -245,9 +250,15 @@ class ReacherEnv:
     and mass 1, the forearm carrying the hand's sphere (radius 1) at its tip, 13 units below the
     shoulder at rest. Shoulder and elbow each turn about the two axes perpendicular to the hanging
     arm (no twist), driven by torques `action * MAX_TORQUE` about the world's x and y on each
-    segment. As in the original, each segment's world angular speed is capped at 7 rad/s and slowed
-    by an angular drag of 0.05, both after every physics step. A goal sphere circles each shoulder on
-    a horizontal circle of radius 8, 1 unit below it, at a speed drawn per arm at reset.
+    segment. Each physics step runs in PhysX's order, as the original's did: every segment first
+    moves as a free body (the push through its inertia, an angular drag of 0.05), its turn is capped
+    at 7 rad/s, and only then do the joints answer (`_solver_torques`). A goal sphere circles each
+    shoulder on a horizontal circle of radius 8, 1 unit below it, at a speed drawn per arm at reset.
+
+    `observation="original"` returns the original's numbers instead of ours: Unity's axes (y up,
+    left-handed), quaternions on its rest value (1, -0, -0, -4.37e-08), the hand entry its constant
+    (0, 1, 0), its goal speed's sign; actions are then read in its sense too. `UnityEnvironment`
+    uses it, so that code and weights made for the original run unchanged.
 
     Shapes (n = num_arms):
         reset()  -> obs (n, 33) float32, info dict
@@ -288,7 +299,7 @@ class ReacherEnv:
             self._client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         self._build_scene()
         self._q = self._qd = np.zeros((self.num_arms, 4))  # joint angles and speeds: the state
-        self._frames = _arm_frames(self._q)
+        self._frames = self._frames_before = _arm_frames(self._q)
         self._in_goal = np.zeros(self.num_arms, dtype=bool)
         self._steps: int | None = None  # None until reset
 
@@ -331,7 +342,7 @@ class ReacherEnv:
         """The arms as branches of fixed multibodies, up to ARMS_PER_BODY a body, so that the
         torques and each state read are one PyBullet call per body (one for the task's 20 arms)."""
         c = self._client
-        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setGravity(0, 0, -GRAVITY, physicsClientId=c)
         pb.setTimeStep(PHYSICS_DT, physicsClientId=c)
         n = self.num_arms
         cols = math.ceil(math.sqrt(n))
@@ -406,7 +417,7 @@ class ReacherEnv:
             self.np_random = np.random.default_rng(seed)
         n = self.num_arms
         self._q, self._qd = np.zeros((n, 4)), np.zeros((n, 4))
-        self._frames = _arm_frames(self._q)
+        self._frames = self._frames_before = _arm_frames(self._q)
         self._write_joint_states()
         start = self.np_random.integers(0, 360, n).astype(np.float64)  # whole degrees, as Random.Range(0, 360)
         self._goal_rate = self.np_random.uniform(-self.goal_speed, self.goal_speed, n)  # degrees per physics step
@@ -433,14 +444,16 @@ class ReacherEnv:
         pushes = _action_torques(actions)
         substeps = PHYSICS_STEPS_PER_STEP
         hands = np.empty((substeps, self.num_arms, 3))
+        no_acceleration = np.zeros_like(self._qd)
         for k in range(substeps):
-            # The original pushes each body about the world's axes on every physics step, and PhysX
-            # clamps each body's turn before its joints answer: both follow the pose, physics step
-            # by physics step. PyBullet clears the torques after each step.
-            self._write_torques(_joint_torques(self._frames, *_solver_torques(self._frames, self._qd, pushes)))
+            # PhysX's step as joint torques (`_solver_torques`), plus the torques with which PyBullet's
+            # step would bring in its own gravity and velocity products, so that it does not. The
+            # pushes are about the world's axes, so their map to the joints follows the pose.
+            torques = _solver_torques(self._frames_before, self._frames, self._qd, pushes)
+            self._write_torques(torques + self.inverse_dynamics(self._q, self._qd, no_acceleration))
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
-            self._frames = _arm_frames(self._q)
+            self._frames_before, self._frames = self._frames, _arm_frames(self._q)
             hands[k] = _hand_positions(self._frames)
         self._physics_steps += substeps
         self._steps += 1
@@ -549,7 +562,7 @@ class ReacherEnv:
             raise ValueError(f"q and qd must be finite arrays of shape {expected} (arms, joints), "
                              f"got {q.shape} and {qd.shape}")
         self._q, self._qd = q.copy(), qd.copy()
-        self._frames = _arm_frames(self._q)
+        self._frames = self._frames_before = _arm_frames(self._q)
         self._write_joint_states()
         return self._observe()
 
@@ -711,36 +724,59 @@ def _action_torques(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return upper, forearm
 
 
-def _solver_torques(frames: _ArmFrames, qd: np.ndarray, pushes: tuple[np.ndarray, np.ndarray]
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """World torques (3, n) on the two bodies that carry one physics step out in PhysX's order.
+def _body_motion(frames: _ArmFrames, qd: np.ndarray) -> tuple[tuple, tuple]:
+    """Where the bodies are and how they move, relative to the shoulder, each (3, n): the centres
+    of mass of the upper segment and the forearm and the elbow; then each body's (v, w), the
+    velocity of its centre of mass and its turn, at joint speeds qd in the pose of `frames`."""
+    w_upper, w_forearm = _spins(frames, qd)
+    elbow = -UPPER_LENGTH * frames.upper_z
+    c_upper, c_forearm = -UPPER_COM * frames.upper_z, elbow - FOREARM_COM * frames.forearm_z
+    v_upper = _cross(w_upper, c_upper)
+    v_forearm = _cross(w_upper, elbow) + _cross(w_forearm, c_forearm - elbow)
+    return (c_upper, c_forearm, elbow), (v_upper, w_upper, v_forearm, w_forearm)
 
-    PhysX first moves each body as if it were free (its unconstrained velocity): the push through
-    the body's world inertia tensor, then the angular drag, then the speed cap on the whole vector,
 
-        u = clamp_7((w + dt I^-1 push) (1 - 0.05 dt)),
+def _solver_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, pushes: tuple[np.ndarray, np.ndarray]
+                    ) -> np.ndarray:
+    """Joint torques (n, 4) that make a PyBullet step of the arms (from rest of velocity products
+    and gravity: `ReacherEnv.step` adds those) the step PhysX takes, in its order.
 
-    and only then lets the joint solver project the bodies' velocities onto the motions the joints
-    allow (qd = M^-1 J^T Mb u: the kinetic-energy projection). A body's inertia along its long
-    axis is 15-30 times smaller than across it, so a push with a part along a tilted segment spins
-    it up along its axis first; the clamp then shortens the whole turn, swing included, and the
-    joint takes out the spin it locks: the swing has lost speed.
+    PhysX holds each body's own velocity, which its last step left compatible with the joints of
+    the pose before (`before`): V = J_before qd. It first moves each body as if it were free, its
+    unconstrained velocity U: gravity on v, and on w the push through the body's world inertia
+    tensor, then the angular drag, then the speed cap on the whole vector,
 
-    The torque I (u - w) / dt takes a body from w to u in one step; PyBullet's joints then answer it
-    with the same projection (its step is qd + dt M^-1 J^T torque, the projection's first order).
-    Below the cap it is the push less the drag torque 0.05 I w.
+        U = (v + g dt,  clamp_7((w + dt I^-1 push) (1 - 0.05 dt))),
+
+    and only then lets the joint solver project U onto the motions the joints allow now: joint
+    speeds qd' = M^-1 J^T Mb U, the kinetic-energy projection (Mb the bodies' masses and inertias,
+    M = J^T Mb J). Two things follow. A segment's inertia along its long axis is 15-30 times
+    smaller than across it, so a push with a part along a tilted segment spins it up along its axis;
+    the clamp shortens the whole turn, swing included, and the joint takes the spin out. And the
+    part of V that the new pose's joints cannot hold (a fast swing's velocity points off its
+    circle a step later) is lost: fast motion is damped, by about (w dt)^2 of its energy a step.
+
+    PyBullet's step from qd is qd + dt M^-1 (torque - velocity products - gravity); with those two
+    cancelled, the torque J^T Mb (U - J qd) / dt lands it exactly on the projection of U.
     """
-    out = []
-    for push, w, z, inertia in zip(pushes, _spins(frames, qd), (frames.upper_z, frames.forearm_z),
-                                   (UPPER_INERTIA, FOREARM_INERTIA)):
+    (c_upper, c_forearm, elbow), now = _body_motion(frames, qd)
+    _, carried = _body_motion(before, qd)
+    wrenches = []
+    for k, (push, z, inertia) in enumerate(zip(pushes, (frames.upper_z, frames.forearm_z),
+                                               (UPPER_INERTIA, FOREARM_INERTIA))):
+        (v, w), (v_now, w_now) = carried[2 * k:2 * k + 2], now[2 * k:2 * k + 2]
         across, along = inertia[0], inertia[2]  # I = across * 1 + (along - across) z z^T in the world
         u = w + PHYSICS_DT * (push / across + (1 / along - 1 / across) * (z * push).sum(axis=0) * z)
         u *= 1.0 - ANGULAR_DRAG * PHYSICS_DT
-        speed2 = (u * u).sum(axis=0)
-        u *= np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / np.maximum(speed2, 1e-300)))
-        change = u - w
-        out.append((across * change + (along - across) * (z * change).sum(axis=0) * z) / PHYSICS_DT)
-    return out[0], out[1]
+        u *= np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / np.maximum((u * u).sum(axis=0), 1e-300)))
+        turn = u - w_now
+        force = SEGMENT_MASS * (v - v_now) / PHYSICS_DT
+        force[2] -= SEGMENT_MASS * GRAVITY
+        wrenches.append((force, (across * turn + (along - across) * (z * turn).sum(axis=0) * z) / PHYSICS_DT))
+    (f_upper, t_upper), (f_forearm, t_forearm) = wrenches
+    # a body's force and torque reach a joint as the torque about its pivot along its axis
+    return _joint_torques(frames, t_upper + _cross(c_upper, f_upper) + _cross(elbow, f_forearm),
+                          t_forearm + _cross(c_forearm - elbow, f_forearm))
 
 
 def _joint_torques(frames: _ArmFrames, upper: np.ndarray, forearm: np.ndarray) -> np.ndarray:
@@ -2954,10 +2990,9 @@ def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repe
     disturbed by other work on the machine) and the ratio is the median of the repeats' ratios. The
     bare run is what any torque-driven PyBullet simulation of these bodies must do: set the same
     torques and call `stepSimulation`, 4 times per environment step (`ReacherEnv.bare_physics_step`);
-    `round_trip_over_bare` adds reading and writing back the joints' state on each physics step,
-    which the speed cap needs whenever an arm is over it (the floor under `env_over_bare` here).
-    The actions are held fixed, so the arms spin up to the speed cap and stay there: the
-    environment's most expensive case (the cap's joint-state write happens every physics step).
+    `read_over_bare` adds reading the joints' state after each physics step, which the speed cap
+    needs (each body's turn) and the reward too (the hands): the floor under `env_over_bare` here.
+    The actions are held fixed and large, so the arms flail against the speed cap throughout.
     """
     with ReacherEnv(num_arms, seed=0, max_steps=steps) as env:
         actions = random_policy(env, seed=0)(None) * 0.5
@@ -2967,12 +3002,12 @@ def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repe
             for _ in rollout(env, lambda obs: actions):
                 pass
 
-        def run_bare(state_round_trip: bool = False) -> None:
+        def run_bare(read_state: bool = False) -> None:
             env.reset()
             for _ in range(steps * PHYSICS_STEPS_PER_STEP):
-                env.bare_physics_step(torques, state_round_trip)
+                env.bare_physics_step(torques, read_state)
 
-        runs = (run_env, run_bare, functools.partial(run_bare, state_round_trip=True))
+        runs = (run_env, run_bare, functools.partial(run_bare, read_state=True))
         times = np.array([[_best_time(run, 1) for run in runs] for _ in range(repeats)])
     env_seconds, bare_seconds, _ = times.min(axis=0)
     return {
@@ -2983,7 +3018,7 @@ def benchmark_environment(num_arms: int = NUM_ARMS, steps: int = MAX_STEPS, repe
         "episode_seconds": env_seconds * MAX_STEPS / steps,
         "bare_physics_steps_per_second": steps * PHYSICS_STEPS_PER_STEP / bare_seconds,
         "env_over_bare": float(np.median(times[:, 0] / times[:, 1])),
-        "round_trip_over_bare": float(np.median(times[:, 2] / times[:, 1])),
+        "read_over_bare": float(np.median(times[:, 2] / times[:, 1])),
     }
 
 
@@ -3370,8 +3405,8 @@ def _cmd_bench(args: argparse.Namespace) -> None:
           f"   {env['episode_seconds']:.2f} s per 1000-step episode")
     print(f"  bare PyBullet: {env['bare_physics_steps_per_second']:8.0f} physics steps/s;"
           f" the environment takes {env['env_over_bare']:.2f}x the bare physics time")
-    print(f"  bare PyBullet reading and writing back every joint's state (the speed cap's floor):"
-          f" {env['round_trip_over_bare']:.2f}x")
+    print(f"  bare PyBullet reading every joint's state after each physics step (the speed cap's floor):"
+          f" {env['read_over_bare']:.2f}x")
     print(f"learner, default DDPGConfig, {learner['torch_threads']} torch threads:")
     print(f"  {learner['updates_per_second']:8.0f} updates/s ({learner['update_ms']:.2f} ms each, of which"
           f" sampling the batch {learner['sample_ms']:.2f} ms);  act for 20 arms {learner['act_ms']:.3f} ms")

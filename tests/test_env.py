@@ -282,12 +282,15 @@ def _jacobian(probe, q):
     return np.column_stack([_bodies(probe, q, e[None])[0] for e in np.eye(4)])
 
 
-def _projected_speeds(probe, q, qd, action, cap):
+def _projected_speeds(probe, q, qd, action, cap, carried=None):
     """Joint speeds after one physics step in PhysX's order, worked out from the arm's observations
-    alone: each body's unconstrained velocity (push through its world inertia, gravity, drag), the
-    clamp of its turn to `cap`, then the kinetic-energy projection qd = M^-1 J^T Mb u."""
+    alone: each body's unconstrained velocity (its motion `carried` from the last step, by default
+    J qd; gravity; the push through its world inertia; drag), the clamp of its turn to `cap`, then
+    the kinetic-energy projection onto the joints of pose q: qd = M^-1 J^T Mb u."""
     J = _jacobian(probe, q)
     u, inertias = _bodies(probe, q, qd)
+    if carried is not None:
+        u = carried.copy()
     Mb = np.zeros((12, 12))
     for k, (I, push) in enumerate(zip(inertias, (action[:2], action[2:]))):
         Mb[6 * k:6 * k + 3, 6 * k:6 * k + 3], Mb[6 * k + 3:6 * k + 6, 6 * k + 3:6 * k + 6] = np.eye(3), I
@@ -312,32 +315,58 @@ def _one_physics_step(monkeypatch, q, qd, action, cap=rl.MAX_ANGULAR_SPEED):
 FLAILING = (np.array([[0.3, 0.6, -0.4, 0.2]]), np.array([[4.0, 1.0, -2.0, 1.5]]), [1.0, -0.5, 0.3, 1.0])
 
 
-def test_the_speed_cap_acts_before_the_joints_as_the_exact_projection_predicts(monkeypatch):
-    # What the clamp changes in the joints' speeds is the exact projection's change,
-    # M^-1 J^T Mb (clamp(u) - u), with J and the inertias taken from the arm's own observations.
+def test_a_physics_step_is_the_exact_projection_of_the_clamped_free_bodies(monkeypatch):
     q, qd, action = FLAILING
-    capped, free = (_one_physics_step(monkeypatch, q, qd, action, cap) for cap in (7.0, np.inf))
-    monkeypatch.setattr(rl, "PHYSICS_STEPS_PER_STEP", 4)
     with rl.ReacherEnv(1, seed=0) as probe:
         probe.reset(seed=0)
-        predicted = _projected_speeds(probe, q, qd, action, 7.0) - _projected_speeds(probe, q, qd, action, np.inf)
-    assert np.abs(predicted).max() > 0.4  # the clamp matters here: half a radian per second at the elbow
-    np.testing.assert_allclose(capped - free, predicted, rtol=0.01, atol=2e-3)
+        predicted = {cap: _projected_speeds(probe, q, qd, action, cap) for cap in (7.0, np.inf)}
+    assert np.abs(predicted[7.0] - predicted[np.inf]).max() > 0.4  # the clamp matters: 0.5 rad/s at the elbow
+    np.testing.assert_allclose(_one_physics_step(monkeypatch, q, qd, action), predicted[7.0], atol=2e-3)
 
 
-def test_without_the_cap_a_physics_step_is_pybullets_answer_to_the_pushes_and_the_drag(monkeypatch):
-    # The arm of dynamics version 1 with its cap taken out: PyBullet's joints answering the world
-    # torques (the action's push, less the drag 0.05 I w), each reaching a joint as J_w^T torque.
-    q, qd, action = FLAILING
-    free = _one_physics_step(monkeypatch, q, qd, action, cap=np.inf)
-    with rl.ReacherEnv(1, seed=0) as env:
-        env.reset(seed=0)
-        J = _jacobian(env, q)
-        w, inertias = _bodies(env, q, qd)
-        torques = np.concatenate([np.r_[0, 0, 0, rl.MAX_TORQUE * np.r_[push, 0.0] - rl.ANGULAR_DRAG * I @ w[6 * k + 3:6 * k + 6]]
-                                  for k, (I, push) in enumerate(zip(inertias, (action[:2], action[2:])))])
-        needed = env.inverse_dynamics(q, qd, (free - qd[0])[None] / rl.PHYSICS_DT)[0]
-    np.testing.assert_allclose(needed, J.T @ torques, rtol=0.01, atol=0.5)
+def test_the_bodies_carry_their_motion_into_the_next_step_as_physx_holds_it(monkeypatch):
+    # PhysX keeps each body's velocity, which its last step made fit the joints of the pose before;
+    # the next step projects that velocity onto the joints of the new pose.
+    monkeypatch.setattr(rl, "PHYSICS_STEPS_PER_STEP", 1)
+    q, qd, _ = FLAILING
+    with rl.ReacherEnv(1, seed=0, max_steps=5) as env, rl.ReacherEnv(1, seed=0) as probe:
+        env.reset(seed=0), probe.reset(seed=0)
+        env.set_joint_states(q, qd)
+        env.step(np.zeros((1, 4)))
+        q1, qd1 = env.joint_states()
+        env.step(np.zeros((1, 4)))
+        carried = _jacobian(probe, q) @ qd1[0]  # the first pose's bodies moving at the new joint speeds
+        predicted = _projected_speeds(probe, q1, qd1, np.zeros(4), np.inf, carried=carried)
+        np.testing.assert_allclose(env.joint_states()[1][0], predicted, atol=2e-3)
+
+
+def _energy(obs):
+    """Kinetic plus potential energy of each arm, from its observation (ours)."""
+    L, total = rl.OBSERVATION_LAYOUT, 0.0
+    for name, inertia, com in (("upper", rl.UPPER_INERTIA, 1.0), ("forearm", rl.FOREARM_INERTIA, rl.FOREARM_COM / 3)):
+        v, w = obs[:, L[f"{name}_velocity"]].astype(np.float64), obs[:, L[f"{name}_angular_velocity"]].astype(np.float64)
+        spin = np.array([_rotation(x) @ np.diag(inertia) @ _rotation(x).T @ y
+                         for x, y in zip(obs[:, L[f"{name}_quaternion"]].astype(np.float64), w)])
+        total = total + 0.5 * (v * v).sum(axis=1) + 0.5 * (w * spin).sum(axis=1)
+    elbow = obs[:, L["upper_position"]] * rl.UPPER_LENGTH / rl.UPPER_CENTRE
+    forearm_com = elbow + (obs[:, L["forearm_position"]] - elbow) * rl.FOREARM_COM / rl.FOREARM_CENTRE
+    return total + 9.81 * (obs[:, L["upper_position"]][:, 2] + forearm_com[:, 2])
+
+
+def test_a_free_swing_loses_energy_as_physx_projection_loses_it_the_faster_the_more():
+    # Left to swing from a raised pose, an arm keeps its energy but for the drag in exact mechanics;
+    # PhysX's projection each step drops the part of the bodies' motion that leaves the joints'
+    # circles, about (w dt)^2 of a swing's energy a physics step.
+    lost = []
+    for raised in (0.4, 1.2):
+        with rl.ReacherEnv(1, seed=0, max_steps=200) as env:
+            env.reset(seed=0)
+            energy = [_energy(env.set_joint_states([[raised, 0.5 * raised, -raised, 0.3]], np.zeros((1, 4))))[0]]
+            energy += [_energy(env.step(np.zeros((1, 4)))[0])[0] for _ in range(150)]
+            rest = _energy(env.reset(seed=0)[0])[0]
+        lost.append((energy[0] - energy[-1]) / (energy[0] - rest))
+    assert 0.0 < lost[0] < lost[1]  # of the energy above rest: the faster swing loses a larger share
+    assert lost[1] > 0.1
 
 
 def test_a_push_along_a_tilted_segment_takes_speed_from_its_swing(monkeypatch):
@@ -367,6 +396,23 @@ def test_rest_and_a_gently_controlled_arm_never_meet_the_cap(monkeypatch):
             rng = np.random.default_rng(0)
             runs.append([env.step(0.1 * rng.uniform(-1, 1, (3, 4)))[0] for _ in range(50)])
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_flailing_arms_can_leave_the_cap_after_a_step_but_stay_within_the_observation_bound():
+    # The cap shortens each body's turn before the joints answer; their answer may be faster.
+    with rl.ReacherEnv(20, seed=0, max_steps=300) as env:
+        env.reset(seed=0)
+        L = rl.OBSERVATION_LAYOUT
+        signs = np.random.default_rng(0).choice([-1.0, 1.0], (20, 4))
+        fastest, inside = 0.0, True
+        for t in range(300):
+            flip = np.where((t // np.array([7, 11, 5, 13])) % 2 == 0, 1.0, -1.0)  # bang-bang at full torque
+            obs = env.step(signs * flip)[0]
+            fastest = max(fastest, *(np.linalg.norm(obs[:, L[name]], axis=1).max() for name in
+                                     ("upper_angular_velocity", "forearm_angular_velocity")))
+            inside &= bool((np.abs(obs) <= rl.OBSERVATION_BOUND).all())
+        assert 7.0 < fastest < rl.OBSERVATION_BOUND[L["upper_angular_velocity"]][0]
+        assert inside
 
 
 def test_random_actions_score_as_on_the_original():

@@ -301,10 +301,10 @@ def test_training_benchmark_splits_the_loop_and_leaves_the_agent_as_it_was():
     assert seconds["learn"] == pytest.approx(agent.learn_seconds) and seconds["physics"] == pytest.approx(env.step_seconds)
 
 
-def test_environment_benchmark_reports_the_env_the_bare_physics_and_the_round_trip_floor():
+def test_environment_benchmark_reports_the_env_the_bare_physics_and_the_state_read_floor():
     result = rl.benchmark_environment(num_arms=2, steps=10, repeats=1)
     assert result["num_arms"] == 2 and result["steps"] == 10
-    for key in ("env_steps_per_second", "bare_physics_steps_per_second", "env_over_bare", "round_trip_over_bare"):
+    for key in ("env_steps_per_second", "bare_physics_steps_per_second", "env_over_bare", "read_over_bare"):
         assert result[key] > 0, key
 
 
