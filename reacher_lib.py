@@ -143,7 +143,7 @@ ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fe
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
 #: Version of the arm's dynamics. Checkpoints record it; one trained on another version is refused.
 #: 0: the first arm; 1: the original's masses, spans, pose, drag and a speed cap after the step;
-#: 2: the speed cap where PhysX applies it, before the joints (`_solver_torques`).
+#: 2: PhysX's step: the speed cap before the joints, the bodies' motion projected onto them.
 DYNAMICS_VERSION = 2
 # Each two-axis joint is two hinges joined by a gimbal ring, which the original does not have: as
 # light as PyBullet's solver allows, so that it changes nothing measurable.
@@ -190,7 +190,7 @@ FOREARM_COM, FOREARM_INERTIA = _segment_mass_properties(with_hand=True)  # 4.45,
 #: The largest size each observation entry can take, in layout order, from the arm's geometry
 #: and the speed cap: segment centres 4 and 10 from the shoulder, the hand 13. The cap bounds each
 #: body's turn before the joints answer, not after (PhysX's order): after a step a segment can
-#: turn faster than 7 rad/s (10.8 at most in stress runs of full random and bang-bang torques),
+#: turn faster than 7 rad/s (11.5 at most in stress runs of full random and bang-bang torques),
 #: so turns are bounded by twice the cap, and the centres of mass move at up to that times their
 #: reach (4, and 7 + 4.45). The last entry, the goal speed, is bounded by the environment's
 #: `goal_speed`. 1 % on top leaves room for rounding (a unit quaternion's entry can come out as
@@ -250,9 +250,10 @@ class ReacherEnv:
     and mass 1, the forearm carrying the hand's sphere (radius 1) at its tip, 13 units below the
     shoulder at rest. Shoulder and elbow each turn about the two axes perpendicular to the hanging
     arm (no twist), driven by torques `action * MAX_TORQUE` about the world's x and y on each
-    segment. Each physics step runs in PhysX's order, as the original's did: every segment first
-    moves as a free body (the push through its inertia, an angular drag of 0.05), its turn is capped
-    at 7 rad/s, and only then do the joints answer (`_solver_torques`). A goal sphere circles each
+    segment. Each physics step is PhysX's, as the original's was: every segment first moves as a
+    free body, carrying the velocity it had (the push through its inertia, gravity, an angular drag
+    of 0.05), its turn is capped at 7 rad/s, and only then do the joints answer, projecting those
+    motions onto the ones they allow (`_solver_torques`). A goal sphere circles each
     shoulder on a horizontal circle of radius 8, 1 unit below it, at a speed drawn per arm at reset.
 
     `observation="original"` returns the original's numbers instead of ours: Unity's axes (y up,
@@ -2927,11 +2928,11 @@ class ReacherVectorEnv(gymnasium.vector.VectorEnv):
 
 
 class ReacherArmEnv(gymnasium.Env):
-    """One arm of the Reacher as a `gymnasium.Env`: `gymnasium.make("reacher_lib/Reacher-v1")`.
+    """One arm of the Reacher as a `gymnasium.Env`: `gymnasium.make("reacher_lib/Reacher-v2")`.
 
     observation (33,) float32, action (4,) in [-1, 1], reward 0 to 0.04 per step, truncated after
     `max_steps` (1000) steps, never terminated. For many arms at once use `ReacherVectorEnv` or
-    `gymnasium.make_vec("reacher_lib/Reacher-v1", num_envs=20, vectorization_mode="vector_entry_point")`.
+    `gymnasium.make_vec("reacher_lib/Reacher-v2", num_envs=20, vectorization_mode="vector_entry_point")`.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 12.5}
@@ -2972,7 +2973,7 @@ def _observation_space(goal_speed: float) -> gymnasium.spaces.Box:
     return gymnasium.spaces.Box(-bound, bound, dtype=np.float32)
 
 
-GYMNASIUM_ID = "reacher_lib/Reacher-v1"  # v0 had the earlier arm (DYNAMICS_VERSION 0)
+GYMNASIUM_ID = "reacher_lib/Reacher-v2"  # the version of DYNAMICS_VERSION: v0 the first arm, v1 the cap after the step
 if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's reload) registers once
     gymnasium.register(GYMNASIUM_ID, entry_point="reacher_lib:ReacherArmEnv",
                        vector_entry_point="reacher_lib:ReacherVectorEnv")

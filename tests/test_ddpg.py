@@ -332,15 +332,20 @@ def test_loading_a_foreign_file_or_wrong_shapes_is_a_clear_error(tmp_path):
         rl.DDPGAgent(33, 4, 5, rl.DDPGConfig(**SMALL)).load(path)
 
 
-def test_a_checkpoint_trained_on_the_earlier_arm_is_refused_in_one_line(tmp_path):
+def test_checkpoints_trained_on_earlier_arms_are_refused_in_one_line(tmp_path):
     agent = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL))
     state = agent.state_dict()
-    assert state["dynamics"] == rl.DYNAMICS_VERSION == 1
-    del state["dynamics"]  # checkpoints of the earlier arm (Reacher-v0) did not record it
-    torch.save(state, tmp_path / "old.pt")
-    with pytest.raises(ValueError, match="dynamics version 0; this reacher_lib simulates version 1") as caught:
-        agent.load(tmp_path / "old.pt")
-    assert "\n" not in str(caught.value)
+    assert state["dynamics"] == rl.DYNAMICS_VERSION == 2
+    for version in (1, None):  # the cap after the step (Reacher-v1); the first arm did not record it
+        if version is None:
+            del state["dynamics"]
+        else:
+            state["dynamics"] = version
+        torch.save(state, tmp_path / "old.pt")
+        expected = f"dynamics version {version or 0}; this reacher_lib simulates version 2"
+        with pytest.raises(ValueError, match=expected) as caught:
+            agent.load(tmp_path / "old.pt")
+        assert "\n" not in str(caught.value)
 
 
 def test_save_is_atomic_and_leaves_no_temporary_files(tmp_path):

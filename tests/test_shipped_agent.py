@@ -51,12 +51,12 @@ def test_cli_says_in_one_line_when_a_checkpoint_is_missing_or_foreign(tmp_path):
     foreign.write_text("hello")
     done = run_cli("render", str(foreign), "--out", str(tmp_path / "x.gif"))
     assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "not a reacher_lib" in done.stderr
-    old = tmp_path / "old.pt"  # an agent trained on the earlier arm (Reacher-v0)
+    old = tmp_path / "old.pt"  # an agent trained on the arm with the cap after the step (Reacher-v1)
     state = rl.DDPGAgent(33, 4, 20).state_dict(optimizers=False)
-    del state["dynamics"]
+    state["dynamics"] = 1
     torch.save(state, old)
     done = run_cli("evaluate", str(old))
-    assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "dynamics version 0" in done.stderr
+    assert done.returncode != 0 and done.stderr.strip().count("\n") == 0 and "dynamics version 1" in done.stderr
 
 
 def test_cli_render_writes_a_gif(tmp_path):
