@@ -2569,8 +2569,8 @@ def check_capstone(agent: DDPGAgent, scores) -> None:
 
     It checks that the pieces are yours, that no transition was stored as terminal (the Reacher
     never ends early: a terminal one is the time limit mistaken for the end of the world), and
-    that the agent learned: its last episodes score well above its first and above random
-    actions' 0.7. Raises AssertionError saying what is wrong.
+    that the agent learned: its last episodes score well above its first and far above random
+    actions' 0.1. Raises AssertionError saying what is wrong.
     """
     scores = [float(v) for v in scores]
 
