@@ -130,7 +130,7 @@ MAX_TORQUE = 150.0  # N*units per unit of action, as in the original
 MAX_ANGULAR_SPEED = 7.0  # rad/s: Unity's default cap on each body's world angular speed
 ANGULAR_DRAG = 0.05  # Unity's angular drag: each physics step scales a body's angular velocity by 1 - 0.05 * dt
 PHYSICS_DT = 0.02  # seconds per physics step
-GRAVITY = 9.81
+GRAVITY = 9.81  # units/s^2, downwards (Unity's default)
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 NUM_ARMS = 20  # the course's version of the task; the original also shipped one arm
@@ -739,8 +739,9 @@ def _body_motion(frames: _ArmFrames, qd: np.ndarray) -> tuple[tuple, tuple]:
 
 def _solver_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, pushes: tuple[np.ndarray, np.ndarray]
                     ) -> np.ndarray:
-    """Joint torques (n, 4) that make a PyBullet step of the arms (from rest of velocity products
-    and gravity: `ReacherEnv.step` adds those) the step PhysX takes, in its order.
+    """Joint torques (n, 4) that turn a PyBullet step of the arms into the step PhysX takes, in its
+    order, once PyBullet's own velocity products and gravity are cancelled (`ReacherEnv.step`
+    adds the torques that cancel them).
 
     PhysX holds each body's own velocity, which its last step left compatible with the joints of
     the pose before (`before`): V = J_before qd. It first moves each body as if it were free, its
