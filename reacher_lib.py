@@ -444,20 +444,20 @@ class ReacherEnv:
             actions = -actions  # Unity's torque (x, 0, z) is (-x, -z, 0) in our axes
         pushes = _action_torques(actions)
         substeps = PHYSICS_STEPS_PER_STEP
-        hands = np.empty((substeps, self.num_arms, 3))
-        no_acceleration = np.zeros_like(self._qd)
+        long_axes = np.empty((substeps, 2, 3, self.num_arms))
         for k in range(substeps):
             # PhysX's step as joint torques (`_solver_torques`), plus the torques with which PyBullet's
             # step would bring in its own gravity and velocity products, so that it does not. The
             # pushes are about the world's axes, so their map to the joints follows the pose.
             torques = _solver_torques(self._frames_before, self._frames, self._qd, pushes)
-            self._write_torques(torques + self.inverse_dynamics(self._q, self._qd, no_acceleration))
+            self._write_torques(torques + self._pybullet_own_torques())
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
             self._frames_before, self._frames = self._frames, _arm_frames(self._q)
-            hands[k] = _hand_positions(self._frames)
+            long_axes[k] = self._frames.long_axes
         self._physics_steps += substeps
         self._steps += 1
+        hands = -(UPPER_LENGTH * long_axes[:, 0] + FOREARM_LENGTH * long_axes[:, 1]).transpose(0, 2, 1)
         goals = self._goal_path[self._physics_steps - substeps + 1:self._physics_steps + 1]
         distance = np.linalg.norm(hands - goals, axis=2)  # (substeps, num_arms)
         reward = REWARD_PER_PHYSICS_STEP * (distance < self.goal_radius).sum(axis=0)
@@ -521,10 +521,11 @@ class ReacherEnv:
                                          physicsClientId=self._client)
 
     def _read_joint_states(self) -> None:
-        states = [s for body, joints in zip(self._bodies, self._joints)
-                  for s in pb.getJointStates(body, joints, physicsClientId=self._client)]
-        self._q = np.array([s[0] for s in states]).reshape(self.num_arms, 4)
-        self._qd = np.array([s[1] for s in states]).reshape(self.num_arms, 4)
+        states = []
+        for body, joints in zip(self._bodies, self._joints):
+            states += pb.getJointStates(body, joints, physicsClientId=self._client)
+        self._q = np.fromiter((s[0] for s in states), float, len(states)).reshape(self.num_arms, 4)
+        self._qd = np.fromiter((s[1] for s in states), float, len(states)).reshape(self.num_arms, 4)
 
     def _write_joint_states(self) -> None:
         for body, joints, arms in zip(self._bodies, self._joints, self._arm_slices):
@@ -582,9 +583,18 @@ class ReacherEnv:
         self._check_open()
         tau = []
         for body, arms in zip(self._bodies, self._arm_slices):
-            tau += pb.calculateInverseDynamics(body, *(np.ravel(x[arms]).tolist() for x in (q, qd, qdd)),
-                                               physicsClientId=self._client)
-        return np.reshape(tau, (self.num_arms, 4))
+            tau += pb.calculateInverseDynamics(body, q[arms].ravel().tolist(), qd[arms].ravel().tolist(),
+                                               qdd[arms].ravel().tolist(), physicsClientId=self._client)
+        return np.array(tau).reshape(self.num_arms, 4)
+
+    def _pybullet_own_torques(self) -> np.ndarray:
+        """`inverse_dynamics(q, qd, 0)` at the state now: the torques that hold off PyBullet's own
+        gravity and velocity products in its next step."""
+        tau = []
+        for body, arms in zip(self._bodies, self._arm_slices):
+            q, qd = self._q[arms].ravel().tolist(), self._qd[arms].ravel().tolist()
+            tau += pb.calculateInverseDynamics(body, q, qd, [0.0] * len(q), physicsClientId=self._client)
+        return np.array(tau).reshape(self.num_arms, 4)
 
     # -- pictures and lifetime -----------------------------------------------------------------
 
@@ -679,29 +689,49 @@ class ReacherEnv:
 # -z; the body the original reports is K turned 180 degrees about x. Vectors are (3, n) arrays.
 
 class _ArmFrames(NamedTuple):
-    """World directions, each (3, n), that the physics step needs: the joints' four axes, and the
-    two segments' long axes (pointing up the segment, from the hand towards the shoulder)."""
-    axes: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
-    upper_z: np.ndarray
-    forearm_z: np.ndarray
-    cos: np.ndarray  # (4, n): of the joint angles
-    sin: np.ndarray
+    """The arms' pose as the physics step needs it, world directions in arrays (3, ..., n): the
+    joints' four axes, the two segments' long axes (pointing up the segment, from the hand towards
+    the shoulder), and the Jacobian that maps joint speeds to the bodies' motion in this pose."""
+    axes: np.ndarray  # (3, 4, n): the axis of each joint, in action order
+    upper_z: np.ndarray  # (3, n)
+    forearm_z: np.ndarray  # (3, n)
+    long_axes: np.ndarray  # (2, 3, n): upper_z and forearm_z
+    jacobian: np.ndarray  # (4, 3, 4, n): see `_jacobian`
 
 
 def _arm_frames(q: np.ndarray) -> _ArmFrames:
-    cos, sin = np.cos(q).T, np.sin(q).T
-    c0, c1, c2, c3 = cos
-    s0, s1, s2, s3 = sin
-    x = np.array([c1, s0 * s1, -c0 * s1])  # the upper segment's hinge frame: the elbow's first axis
-    y = np.array([np.zeros_like(c0), c0, s0])  # the shoulder's second axis, Rx(q0) y
-    z = np.array([s1, -s0 * c1, c0 * c1])
-    world_x = np.zeros_like(x)
-    world_x[0] = 1.0
-    return _ArmFrames((world_x, y, x, c2 * y + s2 * z), z, s3 * x - s2 * c3 * y + c2 * c3 * z, cos, sin)
+    (c0, c1, c2, c3), (s0, s1, s2, s3) = np.cos(q).T, np.sin(q).T
+    axes = np.zeros((3, 4, len(q)))
+    axes[0, 0] = 1.0  # the world's x
+    axes[1, 1], axes[2, 1] = c0, s0  # the shoulder's second axis, Rx(q0) y
+    axes[0, 2], axes[1, 2], axes[2, 2] = c1, s0 * s1, -c0 * s1  # the upper segment's hinge frame's x
+    x, y, z = axes[:, 2], axes[:, 1], np.array([s1, -s0 * c1, c0 * c1])
+    axes[:, 3] = c2 * y + s2 * z
+    long_axes = np.array([z, s3 * x - s2 * c3 * y + c2 * c3 * z])
+    return _ArmFrames(axes, long_axes[0], long_axes[1], long_axes, _jacobian(axes, *long_axes))
+
+
+def _jacobian(axes: np.ndarray, upper_z: np.ndarray, forearm_z: np.ndarray) -> np.ndarray:
+    """J (4, 3, 4, n): row blocks v, w of the upper segment, then v, w of the forearm (v the
+    velocity of the centre of mass, w the turn, world axes), one column per joint, so that a
+    body's motion is the sum over joints j of J[:, :, j] qd[:, j]. A joint turning about axis a
+    through pivot p moves each body beyond it by w = a and v = a x (c - p), c the body's centre
+    of mass: the shoulder moves both bodies, the elbow the forearm."""
+    n = upper_z.shape[-1]
+    from_elbow = -FOREARM_COM * forearm_z  # the forearm's centre of mass from the elbow
+    arms = np.empty((3, 6, n))  # c - p, for each joint and body it moves
+    arms[:, :2] = (-UPPER_COM * upper_z)[:, None]
+    arms[:, 2:4] = (-UPPER_LENGTH * upper_z + from_elbow)[:, None]
+    arms[:, 4:] = from_elbow[:, None]
+    moves = _cross(axes[:, [0, 1, 0, 1, 2, 3]], arms)
+    jacobian = np.zeros((4, 3, 4, n))
+    jacobian[0, :, :2], jacobian[1, :, :2] = moves[:, :2], axes[:, :2]
+    jacobian[2], jacobian[3] = moves[:, 2:], axes
+    return jacobian
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """u x v for vectors (3, n): written out, four times faster than np.cross on 20 arms."""
+    """u x v for vectors (3, ...): written out, four times faster than np.cross on 20 arms."""
     return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
 
 
@@ -710,35 +740,22 @@ def _hand_positions(frames: _ArmFrames) -> np.ndarray:
     return -(UPPER_LENGTH * frames.upper_z + FOREARM_LENGTH * frames.forearm_z).T
 
 
-def _spins(frames: _ArmFrames, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World angular velocities (3, n) of the upper segment and the forearm."""
-    a0, a1, a2, a3 = frames.axes
-    upper = qd[:, 0] * a0 + qd[:, 1] * a1
-    return upper, upper + qd[:, 2] * a2 + qd[:, 3] * a3
-
-
-def _action_torques(actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World torques (3, n) on the upper segment and on the forearm for actions (n, 4), already
+def _action_torques(actions: np.ndarray) -> np.ndarray:
+    """World torques (2, 3, n) on the upper segment and on the forearm for actions (n, 4), already
     times MAX_TORQUE: about the world's x and y, entries 0-1 on the upper segment, 2-3 on the forearm."""
-    upper, forearm = np.zeros((3, len(actions))), np.zeros((3, len(actions)))
-    upper[:2], forearm[:2] = actions[:, :2].T, actions[:, 2:].T
-    return upper, forearm
+    pushes = np.zeros((2, 3, len(actions)))
+    pushes[:, :2] = actions.T.reshape(2, 2, -1)
+    return pushes
 
 
-def _body_motion(frames: _ArmFrames, qd: np.ndarray) -> tuple[tuple, tuple]:
-    """Where the bodies are and how they move, relative to the shoulder, each (3, n): the centres
-    of mass of the upper segment and the forearm and the elbow; then each body's (v, w), the
-    velocity of its centre of mass and its turn, at joint speeds qd in the pose of `frames`."""
-    w_upper, w_forearm = _spins(frames, qd)
-    elbow = -UPPER_LENGTH * frames.upper_z
-    c_upper, c_forearm = -UPPER_COM * frames.upper_z, elbow - FOREARM_COM * frames.forearm_z
-    v_upper = _cross(w_upper, c_upper)
-    v_forearm = _cross(w_upper, elbow) + _cross(w_forearm, c_forearm - elbow)
-    return (c_upper, c_forearm, elbow), (v_upper, w_upper, v_forearm, w_forearm)
+# The two bodies' inertias about their centres of mass, across and along the segment, (2, 1, 1):
+# in the world I = across 1 + (along - across) z z^T, and I^-1 = 1 / across + (1 / along - 1 / across) z z^T.
+_ACROSS = np.array([UPPER_INERTIA[0], FOREARM_INERTIA[0]])[:, None, None]
+_ALONG = np.array([UPPER_INERTIA[2], FOREARM_INERTIA[2]])[:, None, None]
+_ALONG_EXTRA, _ALONG_EXTRA_INVERSE = _ALONG - _ACROSS, 1 / _ALONG - 1 / _ACROSS
 
 
-def _solver_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, pushes: tuple[np.ndarray, np.ndarray]
-                    ) -> np.ndarray:
+def _solver_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, pushes: np.ndarray) -> np.ndarray:
     """Joint torques (n, 4) that turn a PyBullet step of the arms into the step PhysX takes, in its
     order, once PyBullet's own velocity products and gravity are cancelled (`ReacherEnv.step`
     adds the torques that cancel them).
@@ -760,47 +777,28 @@ def _solver_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, push
 
     PyBullet's step from qd is qd + dt M^-1 (torque - velocity products - gravity); with those two
     cancelled, the torque J^T Mb (U - J qd) / dt lands it exactly on the projection of U.
+    Both bodies go through each line at once: arrays (2, 3, n), upper segment first.
     """
-    (c_upper, c_forearm, elbow), now = _body_motion(frames, qd)
-    _, carried = _body_motion(before, qd)
-    wrenches = []
-    for k, (push, z, inertia) in enumerate(zip(pushes, (frames.upper_z, frames.forearm_z),
-                                               (UPPER_INERTIA, FOREARM_INERTIA))):
-        (v, w), (v_now, w_now) = carried[2 * k:2 * k + 2], now[2 * k:2 * k + 2]
-        across, along = inertia[0], inertia[2]  # I = across * 1 + (along - across) z z^T in the world
-        u = w + PHYSICS_DT * (push / across + (1 / along - 1 / across) * (z * push).sum(axis=0) * z)
-        u *= 1.0 - ANGULAR_DRAG * PHYSICS_DT
-        u *= np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / np.maximum((u * u).sum(axis=0), 1e-300)))
-        turn = u - w_now
-        force = SEGMENT_MASS * (v - v_now) / PHYSICS_DT
-        force[2] -= SEGMENT_MASS * GRAVITY
-        wrenches.append((force, (across * turn + (along - across) * (z * turn).sum(axis=0) * z) / PHYSICS_DT))
-    (f_upper, t_upper), (f_forearm, t_forearm) = wrenches
-    # a body's force and torque reach a joint as the torque about its pivot along its axis
-    return _joint_torques(frames, t_upper + _cross(c_upper, f_upper) + _cross(elbow, f_forearm),
-                          t_forearm + _cross(c_forearm - elbow, f_forearm))
-
-
-def _joint_torques(frames: _ArmFrames, upper: np.ndarray, forearm: np.ndarray) -> np.ndarray:
-    """Joint torques (n, 4) for world torques (3, n) on the two bodies: a torque on a body reaches
-    a joint as its component along that joint's axis; the shoulder feels both bodies', the elbow
-    the forearm's alone."""
-    a0, a1, a2, a3 = frames.axes
-    both = upper + forearm
-    return np.column_stack([(a0 * both).sum(axis=0), (a1 * both).sum(axis=0),
-                            (a2 * forearm).sum(axis=0), (a3 * forearm).sum(axis=0)])
+    speeds = qd.T  # (4, n)
+    carried = (before.jacobian * speeds).sum(axis=2)  # (4, 3, n): v, w of each body, as PhysX holds them
+    now = (frames.jacobian * speeds).sum(axis=2)  # the same joint speeds in the pose of now
+    z = frames.long_axes
+    u = carried[1::2] + PHYSICS_DT * (pushes / _ACROSS + _ALONG_EXTRA_INVERSE * (z * pushes).sum(axis=1)[:, None] * z)
+    u *= 1.0 - ANGULAR_DRAG * PHYSICS_DT
+    u *= np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / np.maximum((u * u).sum(axis=1), 1e-300)))[:, None]
+    turn = u - now[1::2]
+    wrenches = np.empty_like(now)  # force at the centre of mass and torque, each body: Mb (U - J qd) / dt
+    wrenches[1::2] = (_ACROSS * turn + _ALONG_EXTRA * (z * turn).sum(axis=1)[:, None] * z) / PHYSICS_DT
+    wrenches[0::2] = SEGMENT_MASS / PHYSICS_DT * (carried[0::2] - now[0::2])
+    wrenches[0::2, 2] -= SEGMENT_MASS * GRAVITY
+    return (frames.jacobian * wrenches[:, :, None]).sum(axis=(0, 1)).T  # J^T wrenches
 
 
 def _torque_map(q: np.ndarray) -> np.ndarray:
     """(n, 4, 4) matrices B with joint torques = B @ (world torques x, y on the upper segment, then
-    on the forearm), at angles q."""
-    frames = _arm_frames(q)
-    columns = []
-    for body, axis in ((0, 0), (0, 1), (1, 0), (1, 1)):
-        pushes = [np.zeros((3, len(q))), np.zeros((3, len(q)))]
-        pushes[body][axis] = 1.0
-        columns.append(_joint_torques(frames, *pushes))
-    return np.stack(columns, axis=-1)
+    on the forearm), at angles q: a torque on a body reaches a joint as its component along the
+    joint's axis (J's turn rows, transposed)."""
+    return _arm_frames(q).jacobian[[1, 1, 3, 3], [0, 1, 0, 1]].transpose(2, 1, 0)
 
 
 def _quaternion_of_hinges(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -821,14 +819,12 @@ def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames, rest_turn
     in the observation's meaning (SEGMENT_FIELDS), each (n, 3) or (n, 4), positions relative to
     the shoulder, velocities of the centres of mass. A body is its hinge frame turned by
     `rest_turn` about x: pi, or the original's float32 half turn."""
-    spin_upper, spin_forearm = _spins(frames, qd)
+    v_upper, spin_upper, v_forearm, spin_forearm = (frames.jacobian * qd.T).sum(axis=2).transpose(0, 2, 1)
     elbow = -UPPER_LENGTH * frames.upper_z
     turn_upper = _quaternion_of_hinges(q[:, 0] + rest_turn, -q[:, 1])  # K Rx(t) = Rx(q0 + t) Ry(-q1)
     turn_forearm = _quaternion_product(turn_upper, _quaternion_of_hinges(q[:, 2], -q[:, 3]))
-    upper = ((-UPPER_CENTRE * frames.upper_z).T, turn_upper, spin_upper.T,
-             _cross(spin_upper, -UPPER_COM * frames.upper_z).T)
-    forearm = ((elbow - FOREARM_CENTRE * frames.forearm_z).T, turn_forearm, spin_forearm.T,
-               (_cross(spin_upper, elbow) - FOREARM_COM * _cross(spin_forearm, frames.forearm_z)).T)
+    upper = ((-UPPER_CENTRE * frames.upper_z).T, turn_upper, spin_upper, v_upper)
+    forearm = ((elbow - FOREARM_CENTRE * frames.forearm_z).T, turn_forearm, spin_forearm, v_forearm)
     return upper, forearm
 
 
