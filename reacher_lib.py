@@ -1468,11 +1468,13 @@ def check_td_target(fn: Callable) -> None:
     itself, so that an edit of the library cannot change what a learner is graded against.
     Raises AssertionError saying what is wrong.
     """
-    def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None):
+    def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None,
+               terminal_reward=True):
         alive, y = torch.ones(len(q)), torch.zeros(len(q))
         for k in range(r.shape[1]):
-            y = y + (alive if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
-            alive = alive * (1.0 - done[:, k])
+            still = alive * (1.0 - done[:, k])
+            y = y + ((alive if terminal_reward else still) if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
+            alive = still
         return y + (alive if stop_bootstrap else 1.0) * (gamma ** r.shape[1] if bootstrap is None else bootstrap) * q
 
     mistakes = [
@@ -1481,6 +1483,9 @@ def check_td_target(fn: Callable) -> None:
         (dict(stop_rewards=False), "rewards after an episode's terminal step belong to the next episode:"
                                    " stop adding rewards after the first terminal step"),
         (dict(discount_rewards=False), "reward k of the window is worth gamma^k r_k: discount each reward"),
+        (dict(terminal_reward=False), "the reward of the step that ends the episode still counts: add r_k, then stop"
+                                      " (with n = 1, y = r + gamma (1 - terminated) next_q, not (1 - terminated)"
+                                      " (r + gamma next_q))"),
         ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
     ]
 
@@ -2069,10 +2074,14 @@ def check_critic_loss(fn: Callable) -> None:
     critic, target_critic, actor, target_actor = agent.critics[0], agent.critic_targets[0], agent.actor_local, agent.actor_target
     obs, actions, rewards, next_obs, terminated, discounts = batch
 
-    def loss_with(critic_next, actor_next, discount, done=terminated, mean=True) -> float:
+    def loss_with(critic_next, actor_next, discount, done=terminated, mean=True, broadcast=False,
+                  terminal_reward=True) -> float:
         with torch.no_grad():
             y = rewards + discount * (1 - done) * critic_next(next_obs, actor_next(next_obs)).squeeze(1)
-            error = (critic(obs, actions).squeeze(1) - y) ** 2
+            if not terminal_reward:
+                y = (1 - done) * (rewards + discount * critic_next(next_obs, actor_next(next_obs)).squeeze(1))
+            q = critic(obs, actions)
+            error = (q - y if broadcast else q.squeeze(1) - y) ** 2  # (B, 1) - (B,) is (B, B)
             return float(error.mean() if mean else error.sum())
 
     gamma, n = agent.config.gamma, agent.config.n_step
@@ -2089,6 +2098,13 @@ def check_critic_loss(fn: Callable) -> None:
         (loss_with(target_critic, target_actor, gamma**n), "use each transition's own discount, batch.discounts, not"
                                                            " gamma ** n_step for all"),
         (loss_with(target_critic, target_actor, discounts, mean=False), "average the squared errors over the batch (mean, not sum)"),
+        (loss_with(target_critic, target_actor, discounts, broadcast=True),
+         "shapes: the critic returns Q(s, a) of shape (B, 1) and y has shape (B,), and (B, 1) - (B,) broadcasts"
+         " to (B, B), every Q against every transition's target. Make both (B,): agent.critics[0](batch.obs,"
+         " batch.actions).squeeze(1)"),
+        (loss_with(target_critic, target_actor, discounts, terminal_reward=False),
+         "the reward of the step that ends the episode still counts: y = r + discount (1 - terminated) Q',"
+         " not (1 - terminated) (r + discount Q')"),
     ]
     want = loss_with(target_critic, target_actor, discounts)
     networks = [critic, target_critic, actor, target_actor]

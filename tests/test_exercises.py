@@ -149,6 +149,12 @@ def undiscounted_rewards(rewards, terminated, next_q, gamma):
     return y - (1 - terminated).prod(dim=1) * next_q + (1 - terminated).prod(dim=1) * gamma ** rewards.shape[1] * next_q
 
 
+def drops_the_terminal_reward(rewards, terminated, next_q, gamma):
+    alive_after = torch.cumprod(1 - terminated, dim=1)  # the classic slip: (1 - done) * (r + gamma q)
+    y = (alive_after * gamma ** torch.arange(rewards.shape[1]) * rewards).sum(dim=1)
+    return y + alive_after[:, -1] * gamma ** rewards.shape[1] * next_q
+
+
 def test_td_target_checker_passes_right_answers(capsys):
     rl.check_td_target(right_td_target)
     rl.check_td_target(vectorised_td_target)
@@ -160,6 +166,7 @@ def test_td_target_checker_passes_right_answers(capsys):
     (bootstraps_through_the_end, "must not bootstrap"),
     (counts_rewards_after_the_end, "belong to the next episode"),
     (undiscounted_rewards, "discount each reward"),
+    (drops_the_terminal_reward, "reward of the step that ends the episode still counts"),
     (lambda r, d, q, gamma: right_td_target(r, d, q, gamma)[:, None], "shape"),
     (lambda r, d, q, gamma: (_ for _ in ()).throw(NotImplementedError("not written yet: the target")), "not written yet"),
 ])
@@ -192,7 +199,7 @@ def right_critic_loss(agent, batch):
 
 
 def critic_loss_with(target_critic="critic_targets", target_actor="actor_target", discount=None, detach=True,
-                     done=lambda d: d, reduce="mean", step=False):
+                     done=lambda d: d, reduce="mean", step=False, squeeze=True, terminal_reward=True):
     def loss(agent, batch):
         critic_next = getattr(agent, target_critic)[0]
         actor_next = getattr(agent, target_actor)
@@ -200,7 +207,10 @@ def critic_loss_with(target_critic="critic_targets", target_actor="actor_target"
             next_q = critic_next(batch.next_obs, actor_next(batch.next_obs)).squeeze(1)
             d = batch.discounts if discount is None else discount(agent)
             y = batch.rewards + d * (1 - done(batch.terminated)) * next_q
-        error = (agent.critics[0](batch.obs, batch.actions).squeeze(1) - y) ** 2
+            if not terminal_reward:
+                y = (1 - batch.terminated) * (batch.rewards + d * next_q)
+        q = agent.critics[0](batch.obs, batch.actions)
+        error = ((q.squeeze(1) if squeeze else q) - y) ** 2
         value = error.mean() if reduce == "mean" else error.sum()
         if step:
             agent.critic_optimizer.zero_grad()
@@ -225,6 +235,8 @@ def test_critic_loss_checker_passes_a_right_answer_and_the_library(capsys):
     (critic_loss_with(discount=lambda agent: agent.config.gamma), "own discount.*not gamma"),
     (critic_loss_with(discount=lambda agent: agent.config.gamma ** agent.config.n_step), "gamma \\*\\* n_step"),
     (critic_loss_with(reduce="sum"), "mean, not sum"),
+    (critic_loss_with(squeeze=False), "\\(B, 1\\) - \\(B,\\) broadcasts to \\(B, B\\)"),
+    (critic_loss_with(terminal_reward=False), "reward of the step that ends the episode still counts"),
     (critic_loss_with(step=True), "changed the networks' weights"),
     (lambda agent, batch: right_critic_loss(agent, batch).item(), "scalar tensor"),
 ])
