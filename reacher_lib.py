@@ -1861,12 +1861,15 @@ class DDPGAgent:
         _polyak(self._target_pairs, self.config.tau)
 
     def learn(self, batch: Batch) -> dict[str, float]:
-        """One DDPG update from a minibatch; returns {'critic_loss': ..., 'actor_loss': ...}.
+        """One DDPG update from a minibatch; returns {'critic_loss': ..., 'actor_loss': ...,
+        'mean_q': ...}, mean_q the first critic's mean Q(s, a) of the batch before the update.
 
         The critics step on `critic_loss`; every `policy_delay` updates (1: every update) the actor
         steps on `actor_loss` and the targets follow (`update_targets`).
         """
         c = self.config
+        with torch.no_grad():  # what the critic believes of the batch: a diagnostic, as CleanRL logs qf1_values
+            mean_q = self.critics[0](batch.obs, batch.actions).mean().item()
         critic_loss = self.critic_loss(batch)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -1882,7 +1885,7 @@ class DDPGAgent:
             self.actor_optimizer.step()
             self.update_targets()
             self._last_actor_loss = actor_loss.item()
-        return {"critic_loss": critic_loss.item(), "actor_loss": self._last_actor_loss}
+        return {"critic_loss": critic_loss.item(), "actor_loss": self._last_actor_loss, "mean_q": mean_q}
 
     # -- checkpoints: the agent's file format is written and read here alone ----------------------
 
@@ -2256,13 +2259,25 @@ class TrainingHistory:
     peak_memory_mib: float | None = None
     """The training process's peak resident memory plus its physics worker's, MiB (None where the
     OS does not say)."""
+    critic_losses: np.ndarray | None = None
+    """(episodes,): the mean critic loss of the episode's updates (NaN in an episode without any)."""
+    mean_q: np.ndarray | None = None
+    """(episodes,): the mean, over the episode's updates, of the first critic's mean Q(s, a) of
+    each sampled batch (NaN in an episode without updates): what the critic believes the
+    transitions are worth, to set against the return the arms collect."""
 
     def write_csv(self, path: str | os.PathLike) -> None:
-        """One row per episode: its number, score, window mean and every arm's score."""
+        """One row per episode: its number, score, window mean, every arm's score, and the
+        episode's mean critic loss and mean Q."""
+        n = len(self.episode_scores)
+        losses = np.full(n, np.nan) if self.critic_losses is None else self.critic_losses
+        mean_q = np.full(n, np.nan) if self.mean_q is None else self.mean_q
         with open(path, "w") as f:
-            f.write("episode,score,window_mean," + ",".join(f"arm_{i}" for i in range(self.arm_scores.shape[1])) + "\n")
-            for i, (row, score, mean) in enumerate(zip(self.arm_scores, self.episode_scores, self.window_means)):
-                f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + "\n")
+            f.write("episode,score,window_mean," + ",".join(f"arm_{i}" for i in range(self.arm_scores.shape[1]))
+                    + ",critic_loss,mean_q\n")
+            for i, (row, score, mean, loss, q) in enumerate(zip(self.arm_scores, self.episode_scores,
+                                                                self.window_means, losses, mean_q)):
+                f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + f",{loss:.6g},{q:.6g}\n")
 
     def summary(self) -> dict:
         """The run's totals as plain numbers, for `summary.json`."""
@@ -2498,6 +2513,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
                          f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
     tracker, arm_rows, before = ScoreTracker(threshold, window), [], {"wall_seconds": 0.0, "physics_seconds": 0.0,
                                                                        "env_steps": 0}
+    critic_losses, mean_q = [], []  # per episode: the means over its updates
     if resume:
         if checkpoint is None:
             raise ValueError("resume=True needs the checkpoint to resume from")
@@ -2506,6 +2522,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
         for row in before.pop("arm_scores"):
             tracker.add(row)
             arm_rows.append(row)
+        critic_losses, mean_q = list(before.pop("critic_losses")), list(before.pop("mean_q"))
     _check_choice(overlap, "overlap", (False, True))
     worker = EnvWorker(env) if overlap else None
     threads = torch.get_num_threads()  # restored at the end
@@ -2519,7 +2536,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
                                np.array(tracker.episode_scores), np.array(tracker.window_means), tracker.solved_at,
                                before["wall_seconds"] + time.perf_counter() - start, env_steps, agent.updates,
                                interrupted, before["physics_seconds"] + physics.step_seconds - physics_start,
-                               tracker.window, _peak_memory_mib())
+                               tracker.window, _peak_memory_mib(), np.array(critic_losses), np.array(mean_q))
 
     def save() -> None:
         if checkpoint is not None:
@@ -2529,15 +2546,20 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     try:
         while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
             agent.reset()
-            arm_scores = np.zeros(env.num_arms)
+            arm_scores, sums, learned = np.zeros(env.num_arms), np.zeros(2), 0
             for step in episode(agent.act):
                 losses = agent.step(*step)
-                if losses is not None and not all(math.isfinite(v) for v in losses.values()):
-                    kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
-                    raise RuntimeError(f"a loss became {losses} in episode {tracker.episodes + 1}: training"
-                                       f" diverged (try smaller learning rates){kept}")
+                if losses is not None:
+                    if not all(math.isfinite(v) for v in losses.values()):
+                        kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
+                        raise RuntimeError(f"a loss became {losses} in episode {tracker.episodes + 1}: training"
+                                           f" diverged (try smaller learning rates){kept}")
+                    sums += losses["critic_loss"], losses.get("mean_q", math.nan)
+                    learned += 1
                 arm_scores += step.rewards
                 env_steps += 1
+            critic_losses.append(sums[0] / learned if learned else math.nan)
+            mean_q.append(sums[1] / learned if learned else math.nan)
             arm_rows.append(arm_scores)
             score = tracker.add(arm_scores)
             bar.update(1)
@@ -2627,7 +2649,8 @@ def _write_training_checkpoint(path: str | os.PathLike, agent: DDPGAgent, histor
     """The agent's checkpoint (so that `DDPGAgent.load` reads it) plus a "training" entry."""
     _atomic_torch_save({**agent.state_dict(), "training": {
         "arm_scores": torch.as_tensor(history.arm_scores), "wall_seconds": history.wall_seconds,
-        "physics_seconds": history.physics_seconds, "env_steps": history.env_steps}}, path)
+        "physics_seconds": history.physics_seconds, "env_steps": history.env_steps,
+        "critic_losses": torch.as_tensor(history.critic_losses), "mean_q": torch.as_tensor(history.mean_q)}}, path)
 
 
 def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
@@ -2637,6 +2660,8 @@ def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
         raise ValueError(f"{path} holds an agent, not a training run: nothing to resume")
     run = dict(state["training"])
     run["arm_scores"] = run["arm_scores"].numpy()
+    for name in ("critic_losses", "mean_q"):  # not kept before December 2026: unknown
+        run[name] = run[name].numpy() if name in run else np.full(len(run["arm_scores"]), np.nan)
     return state, run
 
 

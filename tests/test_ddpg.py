@@ -255,8 +255,12 @@ def test_learn_returns_losses_and_moves_the_targets_by_tau():
         agent.step(rng.normal(size=(2, 33)), rng.uniform(-1, 1, (2, 4)), rng.random(2), rng.normal(size=(2, 33)),
                    np.zeros(2))
     target_before = [p.clone() for p in agent.critic_targets[0].parameters()]
-    losses = agent.learn(agent.buffer.sample(16))
-    assert set(losses) == {"critic_loss", "actor_loss"} and all(np.isfinite(list(losses.values())))
+    batch = agent.buffer.sample(16)
+    with torch.no_grad():
+        q_before = agent.critics[0](batch.obs, batch.actions).mean().item()
+    losses = agent.learn(batch)
+    assert set(losses) == {"critic_loss", "actor_loss", "mean_q"} and all(np.isfinite(list(losses.values())))
+    assert losses["mean_q"] == pytest.approx(q_before)  # the critic's belief before this update
     for t, b, l in zip(agent.critic_targets[0].parameters(), target_before, agent.critics[0].parameters()):
         torch.testing.assert_close(t, 0.25 * l + 0.75 * b)
 

@@ -77,6 +77,27 @@ def test_train_records_every_episode_and_stops_when_solved():
     assert len(longer.episode_scores) == 5 and longer.solved_at == 3
 
 
+def test_train_keeps_each_episodes_critic_loss_and_mean_q(tmp_path):
+    """Per episode, the means over its updates of the critic's loss and of Q(s, a) on the sampled
+    batches, as the learner would log them; NaN where an episode had no update (the warm-up)."""
+    env, agent = quick_setup(warmup_steps=60)  # the whole first episode (50 steps) is warm-up
+    seen = []  # (episode, the update's numbers)
+    learn = agent.learn
+    agent.learn = lambda batch: seen.append((agent.episodes, learn(batch))) or seen[-1][1]
+    history = rl.train(env, agent, max_episodes=3, window=100, progress=False, overlap=False)
+    assert history.critic_losses.shape == history.mean_q.shape == (3,)
+    assert np.isnan(history.critic_losses[0]) and np.isnan(history.mean_q[0])
+    for episode in (2, 3):
+        updates = [numbers for e, numbers in seen if e == episode]
+        assert updates, "the later episodes learn"
+        assert history.critic_losses[episode - 1] == pytest.approx(np.mean([u["critic_loss"] for u in updates]))
+        assert history.mean_q[episode - 1] == pytest.approx(np.mean([u["mean_q"] for u in updates]))
+    history.write_csv(tmp_path / "scores.csv")
+    rows = (tmp_path / "scores.csv").read_text().splitlines()
+    assert rows[0].endswith(",critic_loss,mean_q") and rows[1].endswith(",nan,nan")
+    assert float(rows[3].split(",")[-1]) == pytest.approx(history.mean_q[2], rel=1e-5)
+
+
 def test_train_is_reproducible_from_the_seeds():
     runs = []
     for _ in range(2):
@@ -184,6 +205,8 @@ def test_checkpoint_and_resume_continue_the_run(tmp_path):
     np.testing.assert_array_equal(resumed.arm_scores[:2], first.arm_scores)
     assert agent2.episodes == 4 and agent2.updates > agent.updates
     assert resumed.env_steps == 200
+    np.testing.assert_array_equal(resumed.critic_losses[:2], first.critic_losses)  # the diagnostics carry over too
+    assert len(resumed.mean_q) == 4
     loaded = rl.DDPGAgent.from_checkpoint(path)  # a training checkpoint also loads as an agent
     assert loaded.episodes == 4
 
