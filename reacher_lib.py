@@ -37,6 +37,7 @@ import math
 import os
 import pickle
 import select
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -3280,32 +3281,43 @@ def blank_solutions(source: str) -> str:
 
 
 def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEBOOKS) -> list[str]:
-    """Write the learner's version of every notebook in `notebooks` that holds solutions into
-    `out`: solutions blanked (`blank_solutions`), outputs cleared, and the notebook pointed at
-    this reacher_lib.py wherever `out` is. Returns the paths written."""
+    """Write the learner's folder `out`, which works on its own: every notebook of `notebooks`,
+    pointed at this reacher_lib.py wherever `out` is; in those that hold solutions the solutions are
+    blanked (`blank_solutions`) and the outputs cleared, the others keep their outputs to read; and
+    the pictures and data the notebooks open (the shipped agent, the GIF, the recorded runs), so
+    that every link between them works. Returns the paths of the notebooks with exercises."""
     os.makedirs(out, exist_ok=True)
     here, written = os.path.dirname(os.path.abspath(__file__)), []
     for name in sorted(os.listdir(notebooks)):
-        if not name.endswith(".ipynb"):
+        source_path = os.path.join(notebooks, name)
+        if name.startswith(".") or name == "__pycache__":
             continue
-        with open(os.path.join(notebooks, name)) as f:
+        if not name.endswith(".ipynb"):  # the notebooks' pictures and data
+            if os.path.isdir(source_path):
+                shutil.copytree(source_path, os.path.join(out, name), dirs_exist_ok=True)
+            else:
+                shutil.copy2(source_path, out)
+            continue
+        with open(source_path) as f:
             notebook = json.load(f)
         cells = notebook["cells"]
-        if not any(SOLUTION_MARKERS[0] in "".join(cell["source"]) for cell in cells if cell["cell_type"] == "code"):
-            continue
+        exercises = any(SOLUTION_MARKERS[0] in "".join(cell["source"]) for cell in cells if cell["cell_type"] == "code")
         for cell in cells:
             if cell["cell_type"] != "code":
                 continue
-            source = blank_solutions("".join(cell["source"])).replace(
-                'sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
-                f"sys.path.insert(0, {here!r})  # where reacher_lib.py lives")
-            cell["source"] = source.splitlines(keepends=True)
-            cell["outputs"], cell["execution_count"] = [], None
+            source = "".join(cell["source"])
+            if exercises:
+                source = blank_solutions(source)
+                cell["outputs"], cell["execution_count"] = [], None
+            cell["source"] = source.replace('sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
+                                            f"sys.path.insert(0, {here!r})  # where reacher_lib.py lives"
+                                            ).splitlines(keepends=True)
         path = os.path.join(out, name)
         with open(path, "w") as f:
             json.dump(notebook, f, indent=1, ensure_ascii=False)
             f.write("\n")
-        written.append(path)
+        if exercises:
+            written.append(path)
     return written
 
 
@@ -3480,7 +3492,8 @@ def _cmd_bench(args: argparse.Namespace) -> None:
 def _cmd_exercises(args: argparse.Namespace) -> None:
     _make_writable_folder(args.out, "exercises")
     paths = write_exercises(args.out)
-    print(f"wrote {len(paths)} notebooks with their solutions taken out to {args.out}/:")
+    print(f"wrote {args.out}/, every notebook with its pictures and data; these {len(paths)} have their"
+          f" solutions taken out:")
     for path in paths:
         print(f"  {os.path.basename(path)}")
     print(f"open them with `jupyter lab {args.out}`; each checker tells you what is right and what is not")

@@ -398,9 +398,15 @@ def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
     done = subprocess.run([sys.executable, str(root / "reacher_lib.py"), "exercises", "--out", str(tmp_path)],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    written = sorted(p.name for p in tmp_path.glob("*.ipynb"))
-    assert written == ["02_replay_buffer.ipynb", "03_exploration_noise.ipynb", "04_actor_and_critic.ipynb",
-                       "05_soft_updates.ipynb", "09_your_own_ddpg.ipynb"]
+    shipped_names = sorted(p.name for p in (root / "notebooks").glob("*.ipynb"))
+    assert sorted(p.name for p in tmp_path.glob("*.ipynb")) == shipped_names  # the folder works on its own
+    written = ["02_replay_buffer.ipynb", "03_exploration_noise.ipynb", "04_actor_and_critic.ipynb",
+               "05_soft_updates.ipynb", "09_your_own_ddpg.ipynb"]
+    assert [line.strip() for line in done.stdout.splitlines()[1:-1]] == written
+    for name in sorted(set(shipped_names) - set(written)):  # the reading notebooks keep their outputs to read
+        shipped, copy = (json.loads((folder / name).read_text()) for folder in (root / "notebooks", tmp_path))
+        assert [c.get("outputs") for c in copy["cells"]] == [c.get("outputs") for c in shipped["cells"]]
+        assert 'sys.path.insert(0, "..")' not in json.dumps(copy), name
     for name in written:
         shipped = json.loads((root / "notebooks" / name).read_text())
         learner = json.loads((tmp_path / name).read_text())
@@ -420,3 +426,30 @@ def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
         errors = [o for c in notebook.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
         assert errors, name
         assert all("not written yet" in o["evalue"] for o in errors), (name, [o["evalue"] for o in errors])
+
+
+def markdown_links(notebook_path):
+    """The relative links and pictures in a notebook's markdown: (text of the cell, target)."""
+    import json
+    import re
+
+    cells = json.loads(notebook_path.read_text())["cells"]
+    for cell in cells:
+        if cell["cell_type"] == "markdown":
+            for target in re.findall(r"\]\(([^)\s]+)\)", "".join(cell["source"])):
+                if not re.match(r"[a-z]+:", target) and not target.startswith("#"):
+                    yield target.split("#")[0]
+
+
+def test_every_link_between_notebooks_works_in_both_folders(tmp_path):
+    """notebooks/ and the learner's exercises/ (from `write_exercises`): every relative link and
+    picture in the notebooks' text opens a file that is there."""
+    import pathlib
+
+    shipped = pathlib.Path(rl.__file__).parent / "notebooks"
+    rl.write_exercises(tmp_path)
+    for folder in (shipped, tmp_path):
+        links = [(path.name, target) for path in sorted(folder.glob("*.ipynb")) for target in markdown_links(path)]
+        assert len(links) > 20, folder  # the "Next" links, 00's table, the pictures
+        missing = [(name, target) for name, target in links if not (folder / target).exists()]
+        assert not missing, (folder, missing)
