@@ -2191,6 +2191,115 @@ def check_actor_loss(fn: Callable) -> None:
     _exercise("check_actor_loss", [("the loss on a real batch", value), ("the actor's gradient", gradients)])
 
 
+def check_learn(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch) -> {'critic_loss': float, 'actor_loss': float}`, one
+    DDPG update, on a real batch of an agent that has learned before (its optimisers hold state and
+    its weights last update's gradients, as in training).
+
+    In order: the critic steps on `agent.critic_loss(batch)` (its optimiser zeroed, the gradient's
+    norm clipped to `agent.config.grad_clip`), then the actor on `agent.actor_loss(batch)` of the
+    updated critic, stepping the actor's weights alone, then the targets follow
+    (`agent.update_targets()`). The reference is written out here, and the classic mistakes are
+    named by the weights they leave. Raises AssertionError saying what is wrong.
+    """
+    import copy
+
+    def update(agent: DDPGAgent, batch: Batch, *, zero_critic=True, zero_actor=True, clip=True, joint=False,
+               actor_steps_critic=False, actor_first=False, targets_first=False, targets=True) -> None:
+        critic_opt, actor_opt = agent.critic_optimizer, agent.actor_optimizer
+
+        def critic_step():
+            if zero_critic:
+                critic_opt.zero_grad()
+            agent.critic_loss(batch).backward()
+            if clip:
+                nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+            critic_opt.step()
+
+        def actor_step():
+            if zero_actor:
+                actor_opt.zero_grad()
+            agent.actor_loss(batch).backward()
+            actor_opt.step()
+            if actor_steps_critic:
+                critic_opt.step()
+
+        if targets_first:
+            agent.update_targets()
+        if joint:  # one backward of both losses: the actor's loss pushes the critic too
+            critic_opt.zero_grad(), actor_opt.zero_grad()
+            (agent.critic_loss(batch) + agent.actor_loss(batch)).backward()
+            nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+            critic_opt.step(), actor_opt.step()
+        else:
+            for step in ((actor_step, critic_step) if actor_first else (critic_step, actor_step)):
+                step()
+        if targets and not targets_first:
+            agent.update_targets()
+
+    agent, batch = _loss_exercise_agent()
+    agent.learn(batch)  # an update before: Adam's state and the weights' .grad as training leaves them
+    networks = lambda a: [a.critics[0], a.actor_local, a.critic_targets[0], a.actor_target]
+
+    def weights(a: DDPGAgent) -> list[torch.Tensor]:
+        return [p.detach().clone() for m in networks(a) for p in m.parameters()]
+
+    def fresh() -> DDPGAgent:  # the agent as it is, to update once; deepcopy drops a Parameter's .grad
+        copied = copy.deepcopy(agent)
+        for mine, theirs in zip([p for m in networks(copied) for p in m.parameters()],
+                                [p for m in networks(agent) for p in m.parameters()]):
+            mine.grad = None if theirs.grad is None else theirs.grad.clone()
+        return copied
+
+    def after(**mistake) -> list[torch.Tensor]:
+        copied = fresh()
+        update(copied, batch, **mistake)
+        return weights(copied)
+
+    def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+        return all(torch.allclose(x, y, rtol=1e-4, atol=1e-7) for x, y in zip(a, b))
+
+    mistakes = [
+        (dict(zero_critic=False), "the critic's optimiser was not zeroed: the last update's gradients were added to this"
+                                  " one's. Call agent.critic_optimizer.zero_grad() before critic_loss.backward()"),
+        (dict(zero_actor=False), "the actor's optimiser was not zeroed: the last update's gradients were added to this"
+                                 " one's. Call agent.actor_optimizer.zero_grad() before actor_loss.backward()"),
+        (dict(joint=True), "the actor's loss stepped the critic: one backward() of both losses gave the critic the"
+                           " actor's gradient too. Step the critic on its own loss, then the actor on its own"),
+        (dict(actor_steps_critic=True), "the actor's loss stepped the critic: after actor_loss.backward() the critic's"
+                                        " optimiser stepped on the gradient it left in the critic. Step only"
+                                        " agent.actor_optimizer there"),
+        (dict(targets_first=True), "the targets moved before the networks learned: call agent.update_targets() last,"
+                                   " so that they follow the new weights"),
+        (dict(actor_first=True), "the actor stepped before the critic: step the critic first, then the actor on the"
+                                 " gradient of the updated critic, as the DDPG paper does"),
+        (dict(clip=False), "the critic's gradient was not clipped: between backward() and step() call"
+                           " torch.nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)"),
+        (dict(targets=False), "the targets did not move: call agent.update_targets() after the two steps"),
+    ]
+
+    def result() -> str | None:
+        copied = fresh()
+        losses = fn(copied, batch)
+        if not isinstance(losses, dict) or not {"critic_loss", "actor_loss"} <= set(losses):
+            return ("return the two losses as numbers, {'critic_loss': critic_loss.item(), 'actor_loss':"
+                    f" actor_loss.item()}}, got {type(losses).__name__}")
+        if not all(isinstance(losses[k], (int, float)) and math.isfinite(losses[k]) for k in ("critic_loss", "actor_loss")):
+            return "the losses must be finite Python numbers: use .item() on each loss tensor"
+        got = weights(copied)
+        if same(got, after()):
+            return None
+        if same(got, weights(agent)):
+            return "nothing changed: the update must step the critic, the actor and the targets"
+        for mistake, message in mistakes:
+            if same(got, after(**mistake)):
+                return message
+        return ("after your update the weights are not DDPG's: critic step (zero_grad, backward, clip, step), then"
+                " actor step (zero_grad, backward, step), then agent.update_targets()")
+
+    _exercise("check_learn", [("one update on a real batch", result)])
+
+
 # ---------------------------------------------------------------------------
 # 7. Training and the solve criterion
 # ---------------------------------------------------------------------------
@@ -2600,8 +2709,8 @@ def _end_worker(worker: EnvWorker | None, env: ReacherEnv) -> None:
 
 
 def check_capstone(agent: DDPGAgent, scores) -> None:
-    """Check the capstone: `agent` trained with your own replay buffer, noise, critic and actor
-    losses and soft update, and `scores`, its episode scores (mean over arms) in order.
+    """Check the capstone: `agent` trained with your own replay buffer, noise, update (`learn`),
+    critic and actor losses and soft update, and `scores`, its episode scores (mean over arms) in order.
 
     It checks that the pieces are yours, that no transition was stored as terminal (the Reacher
     never ends early: a terminal one is the time limit mistaken for the end of the world), and
@@ -2614,7 +2723,7 @@ def check_capstone(agent: DDPGAgent, scores) -> None:
         for what, mine, library in (("buffer", type(agent.buffer), ReplayBuffer), ("noise", type(agent.noise), OUNoise)):
             if mine is library:
                 return f"agent.{what} is still the library's {library.__name__}: set it to your own"
-        for method in ("critic_loss", "actor_loss", "update_targets"):
+        for method in ("learn", "critic_loss", "actor_loss", "update_targets"):
             if getattr(type(agent), method) is getattr(DDPGAgent, method):
                 return f"{type(agent).__name__}.{method} is still the library's: override it with yours"
         return None

@@ -298,14 +298,20 @@ class MyAgent(rl.DDPGAgent):
             right_soft_update(local, target, self.config.tau)
 
 
+class MyUpdateAgent(MyAgent):
+    def learn(self, batch):
+        self.updates += 1
+        return learn_with()(self, batch)
+
+
 class MyNoise(rl.OUNoise):
     def sample(self):
         self.state = right_ou_step(self.state, self.mu, self.theta, self.sigma, self.rng)
         return self.state.copy()
 
 
-def capstone_agent(terminal=False):
-    agent = MyAgent(33, 4, 2, rl.DDPGConfig(batch_size=8, warmup_steps=0), seed=0)
+def capstone_agent(terminal=False, agent_class=None):
+    agent = (agent_class or MyUpdateAgent)(33, 4, 2, rl.DDPGConfig(batch_size=8, warmup_steps=0), seed=0)
     agent.buffer, agent.noise = NoWrapBuffer(100, 33, 4, seed=0), MyNoise((2, 4), seed=0)
     agent.step(np.zeros((2, 33)), np.zeros((2, 4)), np.zeros(2), np.zeros((2, 33)), np.array([terminal, False]))
     for _ in range(3):
@@ -322,6 +328,7 @@ def test_capstone_checker_passes_own_pieces_that_learned(capsys):
     (lambda: rl.DDPGAgent(33, 4, 2), [1.0] * 6, "still the library's ReplayBuffer"),
     (lambda: capstone_agent(terminal=True), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1], "stored as terminal"),
     (capstone_agent, [0.6, 0.7, 0.6, 0.8, 0.7, 0.6], "did not learn"),
+    (lambda: capstone_agent(agent_class=MyAgent), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1], "MyAgent.learn is still the library's"),
 ])
 def test_capstone_checker_names_what_is_wrong(agent, scores, reason):
     with pytest.raises(AssertionError, match=reason):
@@ -453,3 +460,75 @@ def test_every_link_between_notebooks_works_in_both_folders(tmp_path):
         assert len(links) > 20, folder  # the "Next" links, 00's table, the pictures
         missing = [(name, target) for name, target in links if not (folder / target).exists()]
         assert not missing, (folder, missing)
+
+
+# -- the whole update ---------------------------------------------------------------------------
+
+
+def learn_with(zero_critic=True, zero_actor=True, clip=True, joint=False, actor_steps_critic=False, actor_first=False,
+               targets_first=False, targets=True, returns=True):
+    """A learner's `learn(agent, batch)`, right by default, with one classic slip switched on."""
+    def learn(agent, batch):
+        if targets_first:
+            agent.update_targets()
+        if joint:
+            agent.critic_optimizer.zero_grad()
+            agent.actor_optimizer.zero_grad()
+            critic_loss, actor_loss = agent.critic_loss(batch), agent.actor_loss(batch)
+            (critic_loss + actor_loss).backward()
+            torch.nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+            agent.critic_optimizer.step()
+            agent.actor_optimizer.step()
+        else:
+            losses = {}
+
+            def critic_step():
+                losses["critic"] = loss = agent.critic_loss(batch)
+                if zero_critic:
+                    agent.critic_optimizer.zero_grad()
+                loss.backward()
+                if clip:
+                    torch.nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+                agent.critic_optimizer.step()
+
+            def actor_step():
+                losses["actor"] = loss = agent.actor_loss(batch)
+                if zero_actor:
+                    agent.actor_optimizer.zero_grad()
+                loss.backward()
+                agent.actor_optimizer.step()
+                if actor_steps_critic:
+                    agent.critic_optimizer.step()
+
+            for step in (actor_step, critic_step) if actor_first else (critic_step, actor_step):
+                step()
+            critic_loss, actor_loss = losses["critic"], losses["actor"]
+        if targets and not targets_first:
+            agent.update_targets()
+        if returns:
+            return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item()}
+    return learn
+
+
+def test_learn_checker_passes_a_right_answer_and_the_library(capsys):
+    rl.check_learn(learn_with())
+    rl.check_learn(lambda agent, batch: agent.learn(batch))
+    assert capsys.readouterr().out.count("all 1 checks passed") == 2
+
+
+@pytest.mark.parametrize("wrong, reason", [
+    (learn_with(zero_critic=False), "critic's optimiser was not zeroed"),
+    (learn_with(zero_actor=False), "actor's optimiser was not zeroed"),
+    (learn_with(joint=True), "actor's loss stepped the critic: one backward"),
+    (learn_with(actor_steps_critic=True), "actor's loss stepped the critic: after actor_loss.backward"),
+    (learn_with(targets_first=True), "targets moved before the networks learned"),
+    (learn_with(actor_first=True), "actor stepped before the critic"),
+    (learn_with(clip=False), "not clipped"),
+    (learn_with(targets=False), "targets did not move"),
+    (learn_with(returns=False), "return the two losses"),
+    (lambda agent, batch: {"critic_loss": 0.0, "actor_loss": 0.0}, "nothing changed"),
+    (lambda agent, batch: (_ for _ in ()).throw(NotImplementedError("not written yet: the update")), "not written yet"),
+])
+def test_learn_checker_names_what_is_wrong(wrong, reason):
+    with pytest.raises(AssertionError, match=reason):
+        rl.check_learn(wrong)
