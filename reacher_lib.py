@@ -2854,6 +2854,52 @@ def save_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: int = 12) -
     plt.close(fig)
 
 
+def plot_networks(config: DDPGConfig | None = None, obs_size: int = 33, action_size: int = 4, ax=None):
+    """A picture of the actor and the critic of `config` (the default's if None): their layers and
+    sizes, where the action enters the critic, and where each loss's gradient flows. Returns the axes."""
+    config = config or DDPGConfig()
+    ax = ax or plt.figure(figsize=(11, 4.4)).gca()
+    ax.set_xlim(0, 11)
+    ax.set_ylim(0, 4.4)
+    ax.axis("off")
+
+    def box(x, y, text, color, width=1.42):
+        ax.add_patch(plt.Rectangle((x - width / 2, y - 0.3), width, 0.6, facecolor=color, edgecolor="black", lw=1))
+        ax.text(x, y, text, ha="center", va="center", fontsize=7)
+
+    def arrow(x0, y0, x1, y1, **style):
+        ax.annotate("", xy=(x1, y1), xytext=(x0, y0), arrowprops=dict(arrowstyle="->", lw=1.2, **style))
+
+    scale = "divided by\nOBSERVATION_SCALE" if config.input_scaling else "raw: not scaled"
+    norm = ", batch norm" if config.batch_norm else ""
+    a_sizes = [*config.actor_hidden]
+    c_first, *c_rest = config.critic_hidden
+    actor = [f"observation s\n({obs_size})", scale] + [f"linear {n} + relu{norm if i == 0 else ''}" for i, n in enumerate(a_sizes)] \
+        + [f"linear {action_size} + tanh", f"action mu(s)\n({action_size}, in [-1, 1])"]
+    critic = [f"observation s\n({obs_size})", scale, f"linear {c_first} + relu{norm}",
+              f"join the action\n({c_first} + {action_size} = {c_first + action_size})"] \
+        + [f"linear {n} + relu" for n in c_rest] + ["linear 1", "Q(s, a)"]
+    for row, (y, layers, color, name) in enumerate(((3.5, actor, "#fde3c8", "actor"), (1.2, critic, "#d6e6f5", "critic"))):
+        xs = np.linspace(0.9, 10.1, len(layers))
+        ax.text(0.05, y + 0.55, name, fontsize=10, weight="bold")
+        for i, (x, text) in enumerate(zip(xs, layers)):
+            box(x, y, text, "white" if i in (0, len(layers) - 1) else color)
+            if i:
+                arrow(xs[i - 1] + 0.71, y, x - 0.71, y)
+        if row == 0:
+            actor_out = xs[-1]
+        else:
+            join = xs[3]
+    arrow(actor_out, 3.2, join + 0.25, 1.5, color="tab:orange")  # the actor's action into the critic (for its loss)
+    ax.text((actor_out + join) / 2 - 0.9, 2.35, "a = mu(s) for the actor's loss;\nthe batch's a for the critic's",
+            fontsize=8, color="tab:orange", ha="right")
+    ax.text(10.1, 0.45, "critic's loss (Q - y)^2: steps the critic", fontsize=8, color="tab:blue", ha="right")
+    ax.text(5.5, 0.1, "actor's loss -Q(s, mu(s)): its gradient flows back through the critic (not stepped) into the"
+            " action, then through the actor, whose weights alone step", fontsize=8, color="tab:red", ha="center")
+    arrow(join - 0.25, 1.5, actor_out - 0.45, 3.2, color="tab:red", ls="--")
+    return ax
+
+
 def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), axes=None):
     """Top views of the hands' paths against their goals' paths, one panel per arm (every goal
     circles its own shoulder on the same radius-8 ring, so on one panel they would lie on each

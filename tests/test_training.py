@@ -360,3 +360,14 @@ def test_train_reports_the_time_spent_in_physics():
                                                     critic_hidden=(8,)), seed=0)
     history = rl.train(env, agent, 2, progress=False)
     assert 0 < history.physics_seconds < history.wall_seconds
+
+
+def test_plot_networks_draws_the_configured_layers_and_where_the_action_joins():
+    import matplotlib.pyplot as plt
+
+    ax = rl.plot_networks(rl.DDPGConfig(actor_hidden=(64, 32), critic_hidden=(256, 128), input_scaling=False))
+    texts = [t.get_text() for t in ax.texts]
+    assert "linear 64 + relu" in texts and "linear 32 + relu" in texts  # the actor's layers
+    assert "join the action\n(256 + 4 = 260)" in texts and "linear 128 + relu" in texts  # the critic's
+    assert texts.count("raw: not scaled") == 2
+    plt.close(ax.figure)
