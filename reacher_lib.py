@@ -2213,7 +2213,7 @@ def check_learn(fn: Callable) -> None:
                 critic_opt.zero_grad()
             agent.critic_loss(batch).backward()
             if clip:
-                nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+                nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
             critic_opt.step()
 
         def actor_step():
@@ -2229,7 +2229,7 @@ def check_learn(fn: Callable) -> None:
         if joint:  # one backward of both losses: the actor's loss pushes the critic too
             critic_opt.zero_grad(), actor_opt.zero_grad()
             (agent.critic_loss(batch) + agent.actor_loss(batch)).backward()
-            nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+            nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
             critic_opt.step(), actor_opt.step()
         else:
             for step in ((actor_step, critic_step) if actor_first else (critic_step, actor_step)):
@@ -2274,7 +2274,7 @@ def check_learn(fn: Callable) -> None:
         (dict(actor_first=True), "the actor stepped before the critic: step the critic first, then the actor on the"
                                  " gradient of the updated critic, as the DDPG paper does"),
         (dict(clip=False), "the critic's gradient was not clipped: between backward() and step() call"
-                           " torch.nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)"),
+                           " torch.nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)"),
         (dict(targets=False), "the targets did not move: call agent.update_targets() after the two steps"),
     ]
 

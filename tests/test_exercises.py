@@ -476,7 +476,7 @@ def learn_with(zero_critic=True, zero_actor=True, clip=True, joint=False, actor_
             agent.actor_optimizer.zero_grad()
             critic_loss, actor_loss = agent.critic_loss(batch), agent.actor_loss(batch)
             (critic_loss + actor_loss).backward()
-            torch.nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+            torch.nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
             agent.critic_optimizer.step()
             agent.actor_optimizer.step()
         else:
@@ -488,7 +488,7 @@ def learn_with(zero_critic=True, zero_actor=True, clip=True, joint=False, actor_
                     agent.critic_optimizer.zero_grad()
                 loss.backward()
                 if clip:
-                    torch.nn.utils.clip_grad_norm_(agent._critic_params, agent.config.grad_clip)
+                    torch.nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
                 agent.critic_optimizer.step()
 
             def actor_step():
