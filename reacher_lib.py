@@ -38,6 +38,7 @@ import os
 import pickle
 import select
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -2412,6 +2413,21 @@ class TrainingHistory:
 _SPIN_SECONDS = 0.005  # how long the training process and its worker poll for the other's message before sleeping
 
 
+@contextlib.contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) back until the block is done, where the system allows it (POSIX): a
+    KeyboardInterrupt in the middle of a message would leave the pipe out of step, and the training
+    process and its worker each waiting for the other. The signal is raised as the block ends."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+
 def _send_message(fd: int, message) -> None:
     """Write one pickled message to a pipe, its length first: one system call, however it is read."""
     data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
@@ -2517,16 +2533,18 @@ class EnvWorker:
     def _send(self, command: str, value=None) -> None:
         if self._closed:
             raise RuntimeError("this EnvWorker is closed")
-        self._write((command, value))
-        self._waiting += 1
+        with _ctrl_c_held():  # a message half written would leave the worker waiting for its rest
+            self._write((command, value))
+            self._waiting += 1
 
     def _receive(self):
         try:
-            status, result, self.step_seconds = _receive_message(self.process.stdout.fileno(), _SPIN_SECONDS)
+            with _ctrl_c_held():  # a message half read would leave its rest to be read as the next one's length
+                status, result, self.step_seconds = _receive_message(self.process.stdout.fileno(), _SPIN_SECONDS)
+                self._waiting -= 1
         except (EOFError, ConnectionError, pickle.UnpicklingError):
             self._waiting = 0
             raise self._died() from None
-        self._waiting -= 1
         if status == "error":
             raise result
         return result

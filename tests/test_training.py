@@ -1,5 +1,7 @@
 """The solve criterion, the training loop, checkpoints, evaluation and pictures."""
 
+import os
+import signal
 import types
 
 import matplotlib.pyplot as plt
@@ -371,3 +373,39 @@ def test_plot_networks_draws_the_configured_layers_and_where_the_action_joins():
     assert "join the action\n(256 + 4 = 260)" in texts and "linear 128 + relu" in texts  # the critic's
     assert texts.count("raw: not scaled") == 2
     plt.close(ax.figure)
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+def test_ctrl_c_between_a_replys_length_and_its_body_leaves_the_worker_in_step(monkeypatch):
+    """Ctrl-C can land anywhere; in the middle of a message it must wait for the message's end, or
+    the pipe is out of step and the training process and its worker wait for each other forever."""
+    env = rl.ReacherEnv(2, seed=0, max_steps=20)
+    worker = rl.EnvWorker(env)
+    real_read, armed = os.read, [True]
+
+    def read(fd, count):
+        data = real_read(fd, count)
+        if armed[0] and count == 8:  # a reply's length has been read, its body not yet
+            armed[0] = False
+            os.kill(os.getpid(), signal.SIGINT)
+        return data
+
+    def out_of_step(*_):
+        raise TimeoutError("the worker's pipe is out of step: a reply was read as another's length")
+
+    previous = signal.signal(signal.SIGALRM, out_of_step)
+    signal.alarm(60)  # whatever waits for ever below fails the test instead
+    try:
+        worker.reset(seed=1)
+        monkeypatch.setattr(rl.os, "read", read)
+        worker.step_async(np.zeros((2, 4)))
+        with pytest.raises(KeyboardInterrupt):
+            worker.step_wait()
+        monkeypatch.undo()
+        obs = worker.reset(seed=2)  # a new episode, as train's next one would start
+        assert obs.shape == (2, 33)
+    finally:
+        worker.close()
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+        env.close()
