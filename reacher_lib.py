@@ -447,12 +447,13 @@ class ReacherEnv:
         pushes = _action_torques(actions)
         substeps = PHYSICS_STEPS_PER_STEP
         long_axes = np.empty((substeps, 2, 3, self.num_arms))
+        no_acceleration = np.zeros_like(self._qd)
         for k in range(substeps):
             # PhysX's step as joint torques (`_solver_torques`), plus the torques with which PyBullet's
             # step would bring in its own gravity and velocity products, so that it does not. The
             # pushes are about the world's axes, so their map to the joints follows the pose.
             torques = _solver_torques(self._frames_before, self._frames, self._qd, pushes)
-            self._write_torques(torques + self._pybullet_own_torques())
+            self._write_torques(torques + self.inverse_dynamics(self._q, self._qd, no_acceleration))
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
             self._frames_before, self._frames = self._frames, _arm_frames(self._q)
@@ -587,15 +588,6 @@ class ReacherEnv:
         for body, arms in zip(self._bodies, self._arm_slices):
             tau += pb.calculateInverseDynamics(body, q[arms].ravel().tolist(), qd[arms].ravel().tolist(),
                                                qdd[arms].ravel().tolist(), physicsClientId=self._client)
-        return np.array(tau).reshape(self.num_arms, 4)
-
-    def _pybullet_own_torques(self) -> np.ndarray:
-        """`inverse_dynamics(q, qd, 0)` at the state now: the torques that hold off PyBullet's own
-        gravity and velocity products in its next step."""
-        tau = []
-        for body, arms in zip(self._bodies, self._arm_slices):
-            q, qd = self._q[arms].ravel().tolist(), self._qd[arms].ravel().tolist()
-            tau += pb.calculateInverseDynamics(body, q, qd, [0.0] * len(q), physicsClientId=self._client)
         return np.array(tau).reshape(self.num_arms, 4)
 
     # -- pictures and lifetime -----------------------------------------------------------------
