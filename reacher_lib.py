@@ -42,6 +42,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from dataclasses import dataclass
@@ -2407,17 +2408,24 @@ _SPIN_SECONDS = 0.005  # how long the training process and its worker poll for t
 
 @contextlib.contextmanager
 def _ctrl_c_held() -> Iterator[None]:
-    """Hold Ctrl-C (SIGINT) back until the block is done, where the system allows it (POSIX): a
-    KeyboardInterrupt in the middle of a message would leave the pipe out of step, and the training
-    process and its worker each waiting for the other. The signal is raised as the block ends."""
-    if not hasattr(signal, "pthread_sigmask"):
+    """Hold Ctrl-C back until the block is done: a KeyboardInterrupt in the middle of a message
+    would leave the pipe out of step, and the training process and its worker each waiting for the
+    other. The block's own handler notes the signal; the one before it gets it as the block ends.
+
+    A Python handler, not a signal mask: a mask holds the signal back from one thread only, and
+    torch's threads would take it, and Python raise it in the main thread all the same.
+    """
+    if threading.current_thread() is not threading.main_thread():  # only it may set handlers
         yield
         return
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    caught = []
+    before = signal.signal(signal.SIGINT, lambda number, frame: caught.append(number))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        signal.signal(signal.SIGINT, before)
+        if caught:
+            signal.raise_signal(signal.SIGINT)  # to the handler before: KeyboardInterrupt, as a rule
 
 
 def _send_message(fd: int, message) -> None:

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import threading
 import types
 
 import matplotlib.pyplot as plt
@@ -375,12 +376,15 @@ def test_plot_networks_draws_the_configured_layers_and_where_the_action_joins():
     plt.close(ax.figure)
 
 
-@pytest.mark.skipif(not hasattr(signal, "pthread_sigmask"), reason="POSIX signal masks")
+@pytest.mark.skipif(not hasattr(signal, "SIGALRM"), reason="POSIX signals")
 def test_ctrl_c_between_a_replys_length_and_its_body_leaves_the_worker_in_step(monkeypatch):
     """Ctrl-C can land anywhere; in the middle of a message it must wait for the message's end, or
-    the pipe is out of step and the training process and its worker wait for each other forever."""
+    the pipe is out of step and the training process and its worker wait for each other forever.
+    Another thread is alive, as torch's are in training: the signal may reach the process there."""
     env = rl.ReacherEnv(2, seed=0, max_steps=20)
     worker = rl.EnvWorker(env)
+    idle = threading.Event()
+    threading.Thread(target=idle.wait, daemon=True).start()
     real_read, armed = os.read, [True]
 
     def read(fd, count):
@@ -391,6 +395,7 @@ def test_ctrl_c_between_a_replys_length_and_its_body_leaves_the_worker_in_step(m
         return data
 
     def out_of_step(*_):
+        worker.process.kill()  # what still reads from it ends
         raise TimeoutError("the worker's pipe is out of step: a reply was read as another's length")
 
     previous = signal.signal(signal.SIGALRM, out_of_step)
@@ -405,6 +410,7 @@ def test_ctrl_c_between_a_replys_length_and_its_body_leaves_the_worker_in_step(m
         obs = worker.reset(seed=2)  # a new episode, as train's next one would start
         assert obs.shape == (2, 33)
     finally:
+        idle.set()
         worker.close()
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
