@@ -2415,7 +2415,8 @@ def _ctrl_c_held() -> Iterator[None]:
     A Python handler, not a signal mask: a mask holds the signal back from one thread only, and
     torch's threads would take it, and Python raise it in the main thread all the same.
     """
-    if threading.current_thread() is not threading.main_thread():  # only it may set handlers
+    # only the main thread may set handlers, and one that C code installed could not be put back
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
         yield
         return
     caught = []
