@@ -1627,6 +1627,10 @@ class DDPGConfig:
     """Adam learning rate of the critic."""
     weight_decay: float = 0.0
     """L2 weight decay of the critic's optimiser (the DDPG paper used 1e-2)."""
+    action_l2: float = 3e-3
+    """Weight of a penalty on the actor's mean squared action in its loss (OpenAI Baselines' HER
+    calls it action_l2); 0 is plain DDPG. It keeps the actor off the +-1 bounds, where tanh's
+    gradient vanishes and a saturated actor stops learning (one seed in three did, without it)."""
     actor_hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden layer sizes of the actor."""
     critic_hidden: tuple[int, ...] = HIDDEN_SIZES
@@ -1689,7 +1693,7 @@ class DDPGConfig:
         check("tau", "in (0, 1]", lambda v: 0 < v <= 1)
         for field in ("lr_actor", "lr_critic", "target_noise_clip"):
             check(field, "> 0", lambda v: 0 < v < math.inf)
-        for field in ("weight_decay", "noise_sigma_min", "target_noise"):
+        for field in ("weight_decay", "action_l2", "noise_sigma_min", "target_noise"):
             check(field, ">= 0", lambda v: 0 <= v < math.inf)
         _check_sigma(self.noise_sigma, "DDPGConfig.noise_sigma")
         _check_theta(self.noise_theta, "DDPGConfig.noise_theta")
@@ -1848,8 +1852,13 @@ class DDPGAgent:
         return sum(losses[1:], losses[0])
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
-        """-mean Q(s, mu(s)) of the first critic: descending it climbs the deterministic policy gradient."""
-        return -self.critics[0](batch.obs, self.actor_local(batch.obs)).mean()
+        """-mean Q(s, mu(s)) of the first critic, plus action_l2 * mean(mu(s)**2): descending it
+        climbs the deterministic policy gradient while the penalty keeps the actions off their bounds."""
+        actions = self.actor_local(batch.obs)
+        loss = -self.critics[0](batch.obs, actions).mean()
+        if self.config.action_l2:
+            loss = loss + self.config.action_l2 * (actions ** 2).mean()
+        return loss
 
     def update_targets(self) -> None:
         """Move every target network tau of the way toward its network (`soft_update`, all at once)."""
@@ -1974,7 +1983,8 @@ class DDPGAgent:
         state = _load_checkpoint(path)
         try:
             cls._check_format(state)
-            agent = cls(*state["sizes"], DDPGConfig(**state["config"]), seed=seed)
+            # Checkpoints from before action_l2 existed were trained without the penalty.
+            agent = cls(*state["sizes"], DDPGConfig(**{"action_l2": 0.0, **state["config"]}), seed=seed)
             agent.load_state_dict(state)
         except ValueError as exc:
             raise ValueError(f"{path}: {exc}") from None
@@ -2020,7 +2030,8 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
 def _loss_exercise_agent() -> tuple[DDPGAgent, Batch]:
     """A small agent whose target networks differ from its networks, and a batch of 64 transitions
     with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
-    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0)
+    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0,
+                        action_l2=0.0)  # the exercises write plain DDPG's losses
     agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
                       obs_scale=OBSERVATION_SCALE)
     other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,

@@ -209,7 +209,8 @@ def test_every_config_field_has_a_docstring():
 
 @pytest.mark.parametrize("field, value", [("gamma", 1.5), ("tau", 0.0), ("batch_size", 0), ("lr_actor", -1e-3),
                                           ("noise", "uniform"), ("learn_every", 2.5), ("actor_hidden", ()),
-                                          ("noise_decay", 0.0), ("grad_clip", 0.0), ("warmup_steps", -1)])
+                                          ("noise_decay", 0.0), ("grad_clip", 0.0), ("warmup_steps", -1),
+                                          ("action_l2", -0.1)])
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"DDPGConfig.{field}"):
         rl.DDPGConfig(**{field: value})
@@ -408,6 +409,41 @@ def test_learn_is_its_named_losses_in_sequence():
     torch.testing.assert_close(actor_loss, expected_actor)
     assert critic_loss.requires_grad and actor_loss.requires_grad
     assert agent.learn(batch)["critic_loss"] == pytest.approx(critic_loss.item())
+
+
+def test_action_l2_adds_the_mean_squared_action_to_the_actors_loss_and_zero_is_plain_ddpg():
+    agent = filled_agent()
+    batch = agent.buffer.sample(16)
+    with torch.no_grad():
+        actions = agent.actor_local(batch.obs)
+        plain = -agent.critics[0](batch.obs, actions).mean()
+    for weight in (0.0, 0.003, 0.5):
+        agent.config = dataclasses.replace(agent.config, action_l2=weight)
+        torch.testing.assert_close(agent.actor_loss(batch).detach(), plain + weight * (actions ** 2).mean())
+
+
+def test_action_l2_pulls_a_saturated_actor_back_from_its_bounds():
+    """The penalty's gradient on the actor's output points toward 0, which Q alone may not."""
+    agent = filled_agent()
+    batch = agent.buffer.sample(32)
+    with torch.no_grad():
+        agent.actor_local.out.bias.fill_(2.0)  # tanh(2) = 0.96: every action near +1
+    sizes = {}
+    for weight in (0.0, 1.0):
+        agent.config = dataclasses.replace(agent.config, action_l2=weight)
+        actions = agent.actor_local(batch.obs)
+        penalty_only = agent.actor_loss(batch) + agent.critics[0](batch.obs, actions).mean()
+        (grad,) = torch.autograd.grad(penalty_only, agent.actor_local.out.bias)
+        sizes[weight] = grad
+    assert torch.all(sizes[0.0] == 0) and torch.all(sizes[1.0] > 0)  # descending it lowers every action
+
+
+def test_a_checkpoint_from_before_action_l2_loads_as_trained_without_it(tmp_path):
+    agent = filled_agent()
+    state = agent.state_dict()
+    del state["config"]["action_l2"]
+    torch.save(state, tmp_path / "old.pt")
+    assert rl.DDPGAgent.from_checkpoint(tmp_path / "old.pt").config.action_l2 == 0.0
 
 
 # -- TD3's options -----------------------------------------------------------------------------
