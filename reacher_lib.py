@@ -1722,7 +1722,9 @@ class DDPGConfig:
 #: decay per episode stretched so that sigma falls per transition about as it does with 20 arms.
 #: With the 20-arm defaults one arm scored 2.4 over episodes 281-300; with these, 4.0, and it solved at
 #: episodes 1026, 1198 and 1631 on seeds 0, 1, 2, in about 21 minutes each (the README's results).
-ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000}
+#: Those runs learned without the action penalty, which came later; it stays off here until one arm
+#: has been measured with it.
+ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "action_l2": 0.0}
 
 
 class DDPGAgent:
@@ -3723,7 +3725,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
                            f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
                            " arm learns far more slowly; the best settings measured for it are --set"
-                           " noise_decay=0.9985 --set warmup_steps=20000 (the README's results)")
+                           " noise_decay=0.9985 --set warmup_steps=20000 --set action_l2=0 (the README's results)")
     train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
                            "scores.png and summary.json (default: runs/train)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")

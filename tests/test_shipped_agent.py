@@ -184,7 +184,7 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
     assert rl.DDPGAgent.from_checkpoint(tmp_path / "agent.pt").num_arms == 1
     assert summary["overlap"] is True
     one_arm = rl.DDPGConfig(**rl.ONE_ARM_SETTINGS)  # the README's one-arm settings are DDPGConfig fields
-    assert one_arm.warmup_steps == 20_000 and one_arm.noise_decay == 0.9985
+    assert one_arm.warmup_steps == 20_000 and one_arm.noise_decay == 0.9985 and one_arm.action_l2 == 0.0
     for bad in ("0", "101", "two"):
         done = run_cli("train", "--arms", bad, "--quiet")
         assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad
