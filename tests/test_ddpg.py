@@ -422,20 +422,18 @@ def test_action_l2_adds_the_mean_squared_action_to_the_actors_loss_and_zero_is_p
         torch.testing.assert_close(agent.actor_loss(batch).detach(), plain + weight * (actions ** 2).mean())
 
 
-def test_action_l2_pulls_a_saturated_actor_back_from_its_bounds():
-    """The penalty's gradient on the actor's output points toward 0, which Q alone may not."""
+def test_action_l2_pulls_saturated_actions_toward_zero_where_the_critic_has_no_opinion():
     agent = filled_agent()
     batch = agent.buffer.sample(32)
     with torch.no_grad():
         agent.actor_local.out.bias.fill_(2.0)  # tanh(2) = 0.96: every action near +1
-    sizes = {}
+        agent.critics[0].out.weight.zero_()    # Q(s, a) is a constant: it pulls the actions nowhere
+    grads = {}
     for weight in (0.0, 1.0):
         agent.config = dataclasses.replace(agent.config, action_l2=weight)
-        actions = agent.actor_local(batch.obs)
-        penalty_only = agent.actor_loss(batch) + agent.critics[0](batch.obs, actions).mean()
-        (grad,) = torch.autograd.grad(penalty_only, agent.actor_local.out.bias)
-        sizes[weight] = grad
-    assert torch.all(sizes[0.0] == 0) and torch.all(sizes[1.0] > 0)  # descending it lowers every action
+        (grads[weight],) = torch.autograd.grad(agent.actor_loss(batch), agent.actor_local.out.bias)
+    assert torch.all(grads[0.0] == 0)  # plain DDPG leaves such an actor where it is
+    assert torch.all(grads[1.0] > 0)   # the penalty's descent lowers every action
 
 
 def test_a_checkpoint_from_before_action_l2_loads_as_trained_without_it(tmp_path):
