@@ -34,6 +34,7 @@ import dataclasses
 import functools
 import json
 import math
+import operator
 import os
 import pickle
 import select
@@ -356,6 +357,7 @@ class ReacherEnv:
         self._bodies = [self._build_arms(arms) for arms in groups]
         self._joints = [list(range(4 * len(arms))) for arms in groups]  # per body
         self._arm_slices = [slice(arms.start, arms.stop) for arms in groups]  # each body's rows of an (n, ...) array
+        self._zero_lists = [[0.0] * len(joints) for joints in self._joints]  # no acceleration, per body
         self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
 
     def _build_arms(self, arms: range) -> int:
@@ -448,13 +450,12 @@ class ReacherEnv:
         pushes = _action_torques(actions)
         substeps = PHYSICS_STEPS_PER_STEP
         long_axes = np.empty((substeps, 2, 3, self.num_arms))
-        no_acceleration = np.zeros_like(self._qd)
         for k in range(substeps):
             # PhysX's step as joint torques (`_solver_torques`), plus the torques with which PyBullet's
             # step would bring in its own gravity and velocity products, so that it does not. The
             # pushes are about the world's axes, so their map to the joints follows the pose.
             torques = _solver_torques(self._frames_before, self._frames, self._qd, pushes)
-            self._write_torques(torques + self.inverse_dynamics(self._q, self._qd, no_acceleration))
+            self._write_torques(torques + self._bias_torques())
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
             self._frames_before, self._frames = self._frames, _arm_frames(self._q)
@@ -528,8 +529,8 @@ class ReacherEnv:
         states = []
         for body, joints in zip(self._bodies, self._joints):
             states += pb.getJointStates(body, joints, physicsClientId=self._client)
-        self._q = np.fromiter((s[0] for s in states), float, len(states)).reshape(self.num_arms, 4)
-        self._qd = np.fromiter((s[1] for s in states), float, len(states)).reshape(self.num_arms, 4)
+        self._q = np.fromiter(map(_ANGLE, states), float, len(states)).reshape(self.num_arms, 4)
+        self._qd = np.fromiter(map(_SPEED, states), float, len(states)).reshape(self.num_arms, 4)
 
     def _write_joint_states(self) -> None:
         for body, joints, arms in zip(self._bodies, self._joints, self._arm_slices):
@@ -581,6 +582,16 @@ class ReacherEnv:
             mass, _, inertia, com, *_ = pb.getDynamicsInfo(self._bodies[0], link, physicsClientId=self._client)
             out[name] = {"mass": mass, "centre_of_mass": com[2], "inertia": tuple(inertia)}
         return out
+
+    def _bias_torques(self) -> np.ndarray:
+        """`inverse_dynamics` at the current state and no acceleration: the torques of PyBullet's own
+        gravity and velocity products, which the step cancels. Once per physics step, so without the
+        checks and copies of the public call."""
+        tau = []
+        for body, arms, zeros in zip(self._bodies, self._arm_slices, self._zero_lists):
+            tau += pb.calculateInverseDynamics(body, self._q[arms].ravel().tolist(), self._qd[arms].ravel().tolist(),
+                                               zeros, physicsClientId=self._client)
+        return np.array(tau).reshape(self.num_arms, 4)
 
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Joint torques (num_arms, 4) that give accelerations `qdd` at angles `q` and speeds `qd`."""
@@ -694,6 +705,9 @@ class _ArmFrames(NamedTuple):
     jacobian: np.ndarray  # (4, 3, 4, n): see `_jacobian`
 
 
+_ANGLE, _SPEED = operator.itemgetter(0), operator.itemgetter(1)  # of a PyBullet joint state
+
+
 def _arm_frames(q: np.ndarray) -> _ArmFrames:
     (c0, c1, c2, c3), (s0, s1, s2, s3) = np.cos(q).T, np.sin(q).T
     axes = np.zeros((3, 4, len(q)))
@@ -704,6 +718,9 @@ def _arm_frames(q: np.ndarray) -> _ArmFrames:
     axes[:, 3] = c2 * y + s2 * z
     long_axes = np.array([z, s3 * x - s2 * c3 * y + c2 * c3 * z])
     return _ArmFrames(axes, long_axes[0], long_axes[1], long_axes, _jacobian(axes, *long_axes))
+
+
+_MOVING_AXES = np.array([0, 1, 0, 1, 2, 3])  # the joint of each column of `arms` in `_jacobian`
 
 
 def _jacobian(axes: np.ndarray, upper_z: np.ndarray, forearm_z: np.ndarray) -> np.ndarray:
@@ -718,7 +735,7 @@ def _jacobian(axes: np.ndarray, upper_z: np.ndarray, forearm_z: np.ndarray) -> n
     arms[:, :2] = (-UPPER_COM * upper_z)[:, None]
     arms[:, 2:4] = (-UPPER_LENGTH * upper_z + from_elbow)[:, None]
     arms[:, 4:] = from_elbow[:, None]
-    moves = _cross(axes[:, [0, 1, 0, 1, 2, 3]], arms)
+    moves = _cross(axes[:, _MOVING_AXES], arms)
     jacobian = np.zeros((4, 3, 4, n))
     jacobian[0, :, :2], jacobian[1, :, :2] = moves[:, :2], axes[:, :2]
     jacobian[2], jacobian[3] = moves[:, 2:], axes
