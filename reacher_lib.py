@@ -3776,9 +3776,11 @@ def build_parser() -> argparse.ArgumentParser:
     baselines.add_argument("--json", action="store_true", help="print one JSON object")
     baselines.set_defaults(run=_cmd_baselines)
     bench = commands.add_parser("bench", help="measure the environment, the learner, training's time split, and scaling")
-    bench.add_argument("--arms", type=_positive_int, default=NUM_ARMS)
-    bench.add_argument("--steps", type=_positive_int, default=MAX_STEPS)
-    bench.add_argument("--repeats", type=_positive_int, default=5)
+    bench.add_argument("--arms", type=_positive_int, default=NUM_ARMS, help="arms in the environment's timing (default 20)")
+    bench.add_argument("--steps", type=_positive_int, default=MAX_STEPS,
+                       help="environment steps per timed run (default 1000)")
+    bench.add_argument("--repeats", type=_positive_int, default=5,
+                       help="timed runs of the environment and the learner; the best and the median ratio count (default 5)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--scaling", type=_positive_int, nargs="+", default=list(SCALING_ARMS), metavar="ARMS",
                        help=f"arm counts for the scaling table (default {' '.join(map(str, SCALING_ARMS))})")
