@@ -3443,6 +3443,9 @@ def plot_scaling(rows: list[dict], ax=None):
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xticks(arms, [str(a) for a in arms])
+    plain = plt.FuncFormatter(lambda seconds, _: f"{seconds:g}")  # 0.6, 2, 4 rather than 6 x 10^-1
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
     ax.set_xlabel("arms")
     ax.set_ylabel("seconds per episode")
     ax.legend()
