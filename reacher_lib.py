@@ -3740,8 +3740,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reacher_lib.py", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
-    train_cmd.add_argument("--seed", type=int, default=0)
-    train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES)
+    train_cmd.add_argument("--seed", type=int, default=0, help="seeds the networks, the noise, the replay and the goals (default 0)")
+    train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES,
+                           help=f"stop here if not solved before (default {MAX_EPISODES})")
     train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
                            f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
                            " arm learns far more slowly; the best settings measured for it are --set"
@@ -3761,8 +3762,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
     evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
                               help="a checkpoint from `train` or `DDPGAgent.save` (default: the shipped agent)")
-    evaluate_cmd.add_argument("--episodes", type=_positive_int, default=5)
-    evaluate_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED)
+    evaluate_cmd.add_argument("--episodes", type=_positive_int, default=5, help="greedy episodes to play (default 5)")
+    evaluate_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED,
+                              help=f"seeds the episodes' goals (default {EVALUATION_SEED})")
     evaluate_cmd.add_argument("--json", action="store_true", help="print one JSON object")
     evaluate_cmd.set_defaults(run=_cmd_evaluate)
     render_cmd = commands.add_parser("render", help="save an animated GIF of a trained agent's arms")
@@ -3770,12 +3772,12 @@ def build_parser() -> argparse.ArgumentParser:
     render_cmd.add_argument("--out", required=True, help="the GIF file to write")
     render_cmd.add_argument("--steps", type=_positive_int, default=250, help="steps to record (default 250 = 20 s)")
     render_cmd.add_argument("--every", type=_positive_int, default=5, help="record every N-th step")
-    render_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED)
+    render_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED, help=f"seeds the goals (default {EVALUATION_SEED})")
     render_cmd.set_defaults(run=_cmd_render)
     baselines = commands.add_parser("baselines", help="score the random and the scripted policy")
-    baselines.add_argument("--episodes", type=_positive_int, default=1)
+    baselines.add_argument("--episodes", type=_positive_int, default=1, help="episodes per policy (default 1)")
     baselines.add_argument("--arms", type=_positive_int, default=NUM_ARMS)
-    baselines.add_argument("--seed", type=int, default=0)
+    baselines.add_argument("--seed", type=int, default=0, help="seeds the goals and the random policy (default 0)")
     baselines.add_argument("--json", action="store_true", help="print one JSON object")
     baselines.set_defaults(run=_cmd_baselines)
     bench = commands.add_parser("bench", help="measure the environment, the learner, training's time split, and scaling")
