@@ -1764,6 +1764,7 @@ class DDPGAgent:
                  seed: int | None = None, obs_scale=None) -> None:
         self.config = c = DDPGConfig() if config is None else config
         self.obs_size, self.action_size, self.num_arms = obs_size, action_size, num_arms
+        self.seed = seed  # recorded in checkpoints, so that a resumed run keeps its seed
         seeds = dict(zip(self.GENERATORS, (int(s.generate_state(1)[0]) for s in
                                            np.random.SeedSequence(seed).spawn(len(self.GENERATORS)))))
         # the networks: a target starts as an exact copy of its network
@@ -1926,6 +1927,7 @@ class DDPGAgent:
             "critic_targets": [m.state_dict() for m in self.critic_targets],
             "noise_state": torch.as_tensor(getattr(self.noise, "state", np.zeros(0))),
             "counters": [self.steps, self.updates, self.episodes],
+            "seed": self.seed,
         }
         if optimizers:  # without them half the size: enough to act, evaluate, or train on with fresh optimisers
             state.update(actor_optimizer=self.actor_optimizer.state_dict(),
@@ -1998,10 +2000,13 @@ class DDPGAgent:
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, seed: int | None = None) -> "DDPGAgent":
-        """A new agent with the sizes and config stored in the checkpoint at `path`, loaded from it."""
+        """A new agent with the sizes and config stored in the checkpoint at `path`, loaded from it;
+        its generators start from `seed`, or else from the seed the checkpoint records (its
+        replay buffer starts empty: checkpoints do not hold it)."""
         state = _load_checkpoint(path)
         try:
             cls._check_format(state)
+            seed = state.get("seed") if seed is None else seed  # not recorded before December 2026
             # Checkpoints from before action_l2 existed were trained without the penalty.
             agent = cls(*state["sizes"], DDPGConfig(**{"action_l2": 0.0, **state["config"]}), seed=seed)
             agent.load_state_dict(state)
@@ -3545,16 +3550,17 @@ def _cmd_train(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     out = args.resume or args.out
     checkpoint = os.path.join(out, "checkpoint.pt")
-    config, arms = args.config, args.arms or NUM_ARMS
-    if args.resume:  # the run goes on with its own configuration and arms
+    config, arms, seed = args.config, args.arms or NUM_ARMS, 0 if args.seed is None else args.seed
+    if args.resume:  # the run goes on with its own configuration, arms and seed
         try:
             saved = DDPGAgent.from_checkpoint(checkpoint)
         except (OSError, ValueError) as exc:
             sys.exit(f"reacher_lib.py: train --resume: nothing to resume: {exc}")
         config, arms = saved.config, saved.num_arms
+        seed = saved.seed if saved.seed is not None else 0  # 0: the default of runs that did not record it
     _make_writable_folder(out, "train")
-    with ReacherEnv(arms, seed=args.seed) as env:
-        agent = DDPGAgent.for_env(env, config, seed=args.seed)
+    with ReacherEnv(arms, seed=seed) as env:
+        agent = DDPGAgent.for_env(env, config, seed=seed)
         try:
             history = train(env, agent, args.max_episodes, checkpoint=checkpoint, resume=bool(args.resume),
                             progress=not args.quiet, overlap=not args.no_overlap)
@@ -3563,7 +3569,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
         agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
     history.write_csv(os.path.join(out, "scores.csv"))
     _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
-    history.write_summary(os.path.join(out, "summary.json"), seed=args.seed, num_arms=arms, overlap=not args.no_overlap,
+    history.write_summary(os.path.join(out, "summary.json"), seed=seed, num_arms=arms, overlap=not args.no_overlap,
                           config=dataclasses.asdict(config),
                           torch_threads=learner_threads(not args.no_overlap), resumed=bool(args.resume),
                           command=" ".join(["python reacher_lib.py", *args.argv]))
@@ -3740,7 +3746,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="reacher_lib.py", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
-    train_cmd.add_argument("--seed", type=int, default=0, help="seeds the networks, the noise, the replay and the goals (default 0)")
+    train_cmd.add_argument("--seed", type=int, help="seeds the networks, the noise, the replay and the goals (default 0)")
     train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES,
                            help=f"stop here if not solved before (default {MAX_EPISODES})")
     train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
@@ -3757,7 +3763,8 @@ def build_parser() -> argparse.ArgumentParser:
                            " a time, as the notebooks teach (default: the arms step in a second process while the"
                            " agent learns; both are deterministic)")
     train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
-                           " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig")
+                           " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig, arms"
+                           " and seed; the replay buffer starts empty (checkpoints do not hold it)")
     train_cmd.set_defaults(run=_cmd_train)
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
     evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
@@ -3803,8 +3810,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.argv = argv
     if args.command == "train":
-        if args.resume and (args.set or args.arms):
-            parser.error("train --resume continues the run with its own DDPGConfig and arms: drop --set and --arms")
+        if args.resume and (args.set or args.arms or args.seed is not None):
+            parser.error("train --resume continues the run with its own DDPGConfig, arms and seed: drop --set, --arms"
+                         " and --seed")
         try:
             args.config = DDPGConfig(**dict(args.set))
         except (ValueError, TypeError) as exc:

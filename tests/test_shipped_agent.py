@@ -91,6 +91,7 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert done.returncode == 0, done.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["episodes"] == 3 and summary["resumed"] is True and summary["config"]["batch_size"] == 128
+    assert summary["seed"] == 3  # the run's own seed, which the checkpoint records
     assert summary["overlap"] is False and "--no-overlap" in summary["command"]
     assert len((tmp_path / "scores.csv").read_text().splitlines()) == 4
 
@@ -104,6 +105,8 @@ def test_cli_train_refuses_bad_folders_and_resume_with_set_in_one_line(tmp_path)
     assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "nothing to resume" in done.stderr
     done = run_cli("train", "--resume", str(tmp_path), "--set", "n_step=1")
     assert done.returncode == 2 and "usage:" in done.stderr and "drop --set" in done.stderr
+    done = run_cli("train", "--resume", str(tmp_path), "--seed", "1")
+    assert done.returncode == 2 and "usage:" in done.stderr and "--seed" in done.stderr.splitlines()[-1]
 
 
 def _children_of(parent: int) -> list[int]:
@@ -189,4 +192,4 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
         done = run_cli("train", "--arms", bad, "--quiet")
         assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad
     done = run_cli("train", "--resume", str(tmp_path), "--arms", "20")
-    assert done.returncode == 2 and "drop --set and --arms" in done.stderr
+    assert done.returncode == 2 and "drop --set, --arms and --seed" in done.stderr
