@@ -225,6 +225,16 @@ def _check_number(value, name: str, expected: str, ok: Callable[[float], bool] =
     return float(value)
 
 
+def _check_seed(seed) -> int | None:
+    """`seed` as a plain int (a NumPy integer too), or None."""
+    if seed is None:
+        return None
+    try:
+        return operator.index(seed)
+    except TypeError:
+        raise ValueError(f"seed must be an integer or None, got {seed!r}") from None
+
+
 def _check_choice(value, name: str, choices: tuple) -> None:
     """A ValueError naming `name` and the allowed `choices` unless `value` is one of them."""
     if not any(value == c and type(value) is type(c) for c in choices):  # True is not 1
@@ -455,7 +465,7 @@ class ReacherEnv:
             # step would bring in its own gravity and velocity products, so that it does not. The
             # pushes are about the world's axes, so their map to the joints follows the pose.
             torques = _solver_torques(self._frames_before, self._frames, self._qd, pushes)
-            self._write_torques(torques + self._bias_torques())
+            self._write_torques(torques + self._inverse_dynamics(self._q, self._qd, self._zero_lists))
             pb.stepSimulation(physicsClientId=self._client)
             self._read_joint_states()
             self._frames_before, self._frames = self._frames, _arm_frames(self._q)
@@ -583,23 +593,18 @@ class ReacherEnv:
             out[name] = {"mass": mass, "centre_of_mass": com[2], "inertia": tuple(inertia)}
         return out
 
-    def _bias_torques(self) -> np.ndarray:
-        """`inverse_dynamics` at the current state and no acceleration: the torques of PyBullet's own
-        gravity and velocity products, which the step cancels. Once per physics step, so without the
-        checks and copies of the public call."""
-        tau = []
-        for body, arms, zeros in zip(self._bodies, self._arm_slices, self._zero_lists):
-            tau += pb.calculateInverseDynamics(body, self._q[arms].ravel().tolist(), self._qd[arms].ravel().tolist(),
-                                               zeros, physicsClientId=self._client)
-        return np.array(tau).reshape(self.num_arms, 4)
-
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Joint torques (num_arms, 4) that give accelerations `qdd` at angles `q` and speeds `qd`."""
         self._check_open()
+        return self._inverse_dynamics(q, qd, [qdd[arms].ravel().tolist() for arms in self._arm_slices])
+
+    def _inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd_lists: list[list[float]]) -> np.ndarray:
+        """`inverse_dynamics` with the accelerations as PyBullet takes them, a list per body: the
+        physics step asks for no acceleration every time (`_zero_lists`), without the checks."""
         tau = []
-        for body, arms in zip(self._bodies, self._arm_slices):
-            tau += pb.calculateInverseDynamics(body, q[arms].ravel().tolist(), qd[arms].ravel().tolist(),
-                                               qdd[arms].ravel().tolist(), physicsClientId=self._client)
+        for body, arms, qdd in zip(self._bodies, self._arm_slices, qdd_lists):
+            tau += pb.calculateInverseDynamics(body, q[arms].ravel().tolist(), qd[arms].ravel().tolist(), qdd,
+                                               physicsClientId=self._client)
         return np.array(tau).reshape(self.num_arms, 4)
 
     # -- pictures and lifetime -----------------------------------------------------------------
@@ -1764,7 +1769,7 @@ class DDPGAgent:
                  seed: int | None = None, obs_scale=None) -> None:
         self.config = c = DDPGConfig() if config is None else config
         self.obs_size, self.action_size, self.num_arms = obs_size, action_size, num_arms
-        self.seed = seed  # recorded in checkpoints, so that a resumed run keeps its seed
+        self.seed = _check_seed(seed)  # checkpoints record it: a resumed run keeps it
         seeds = dict(zip(self.GENERATORS, (int(s.generate_state(1)[0]) for s in
                                            np.random.SeedSequence(seed).spawn(len(self.GENERATORS)))))
         # the networks: a target starts as an exact copy of its network

@@ -314,6 +314,8 @@ def test_save_and_load_round_trip(tmp_path):
     assert loaded.config == agent.config and loaded.episodes == 1
     # the copy's generators start from the seed the checkpoint records (a resumed run keeps its seed)
     assert loaded.seed == 0 and rl.DDPGAgent.from_checkpoint(path, seed=5).seed == 5
+    with pytest.raises(ValueError, match="seed must be an integer or None"):
+        rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=0.5)
     np.testing.assert_array_equal(loaded.noise.rng.standard_normal(8),
                                   rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=0).noise.rng.standard_normal(8))
     other = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=9)
