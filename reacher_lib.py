@@ -2056,11 +2056,11 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
 # -- exercises: the two losses ------------------------------------------------------------------
 
 
-def _loss_exercise_agent() -> tuple[DDPGAgent, Batch]:
+def _loss_exercise_agent(action_l2: float = 0.0) -> tuple[DDPGAgent, Batch]:
     """A small agent whose target networks differ from its networks, and a batch of 64 transitions
     with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
     config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0,
-                        action_l2=0.0)  # the exercises write plain DDPG's losses
+                        action_l2=action_l2)
     agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
                       obs_scale=OBSERVATION_SCALE)
     other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,
@@ -2177,52 +2177,68 @@ def check_actor_loss(fn: Callable) -> None:
     """Check a learner's `fn(agent, batch) -> loss`, the actor's loss, on a real batch.
 
     loss = -mean over the batch of Q(s, mu(s)), the critic (`agent.critics[0]`) valuing the actor's
-    (`agent.actor_local`) own actions: minimising it climbs the deterministic policy gradient. The
-    reference is written out here. Raises AssertionError saying what is wrong.
+    (`agent.actor_local`) own actions, plus `agent.config.action_l2` * mean(mu(s)**2): minimising
+    it climbs the deterministic policy gradient, while the penalty keeps the actions off +-1, where
+    tanh passes almost none of dQ/da. Tried on an agent with action_l2 = 0 (plain DDPG) and on one
+    with the default. The reference is written out here. Raises AssertionError saying what is wrong.
     """
-    agent, batch = _loss_exercise_agent()
-    critic, target_critic, actor, target_actor = agent.critics[0], agent.critic_targets[0], agent.actor_local, agent.actor_target
+    def loss_on(agent: DDPGAgent, batch: Batch) -> Callable[[], str | None]:
+        critic, target_critic, actor, target_actor = (agent.critics[0], agent.critic_targets[0], agent.actor_local,
+                                                      agent.actor_target)
+        weight = agent.config.action_l2
 
-    def q_of(q_net, policy, sign=-1.0, mean=True) -> float:
+        def loss_of(q_net, policy, sign=-1.0, mean=True, penalty=1.0) -> float:
+            with torch.no_grad():
+                actions = policy(batch.obs)
+                q = q_net(batch.obs, actions).squeeze(1)
+                return float(sign * (q.mean() if mean else q.sum()) + penalty * weight * (actions ** 2).mean())
+
+        want = loss_of(critic, actor)
         with torch.no_grad():
-            q = q_net(batch.obs, policy(batch.obs)).squeeze(1)
-            return float(sign * (q.mean() if mean else q.sum()))
+            with_batch_actions = float(-critic(batch.obs, batch.actions).mean() + weight * (batch.actions ** 2).mean())
+        mistakes = [
+            (loss_of(critic, actor, sign=1.0), "the sign: the actor should maximise Q, so its loss is -Q(s, mu(s))"),
+            (with_batch_actions, "value the actor's own actions, agent.actor_local(batch.obs), not the batch's stored actions"),
+            (loss_of(target_critic, actor), "the actor learns from the critic being trained, agent.critics[0], not its target"),
+            (loss_of(critic, target_actor), "the loss must be of the actor being trained, agent.actor_local, not its target"),
+            (loss_of(critic, actor, mean=False), "average over the batch (mean, not sum)"),
+            (loss_of(critic, actor, penalty=0.0), f"this agent has agent.config.action_l2 = {weight:g}: add the penalty"
+             " action_l2 * (actions ** 2).mean(), which keeps the actions off +-1, where tanh passes almost none of"
+             " the critic's gradient"),
+            (loss_of(critic, actor, penalty=-1.0), "the penalty is added to the loss, + action_l2 * mean(actions**2):"
+             " subtracted, it pushes the actions toward +-1"),
+        ]
+        networks = [critic, target_critic, actor, target_actor]
 
-    want = q_of(critic, actor)
-    with torch.no_grad():
-        with_batch_actions = float(-critic(batch.obs, batch.actions).mean())
-    mistakes = [
-        (q_of(critic, actor, sign=1.0), "the sign: the actor should maximise Q, so its loss is -Q(s, mu(s))"),
-        (with_batch_actions, "value the actor's own actions, agent.actor_local(batch.obs), not the batch's stored actions"),
-        (q_of(target_critic, actor), "the actor learns from the critic being trained, agent.critics[0], not its target"),
-        (q_of(critic, target_actor), "the loss must be of the actor being trained, agent.actor_local, not its target"),
-        (q_of(critic, actor, mean=False), "average over the batch (mean, not sum)"),
-    ]
-    networks = [critic, target_critic, actor, target_actor]
+        def value() -> str | None:
+            critics_before = _snapshot([critic, target_critic])
+            for m in networks:
+                m.zero_grad(set_to_none=True)
+            loss = fn(agent, batch)
+            if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+                return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}"
+            if _parameters_changed([critic, target_critic], critics_before):
+                return ("the critic's weights changed while computing the actor's loss: an optimiser was stepped"
+                        " on it. Return the loss; `learn` steps the actor's optimiser alone")
+            if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
+                return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
+                        " loss and let `learn` take gradients for the actor's weights only")
+            return _matching(float(loss.detach()), want, mistakes)
+        return value
 
-    def value() -> str | None:
-        critics_before = _snapshot([critic, target_critic])
-        for m in networks:
-            m.zero_grad(set_to_none=True)
-        loss = fn(agent, batch)
-        if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
-            return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}"
-        if _parameters_changed([critic, target_critic], critics_before):
-            return ("the critic's weights changed while computing the actor's loss: an optimiser was stepped"
-                    " on it. Return the loss; `learn` steps the actor's optimiser alone")
-        if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
-            return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
-                    " loss and let `learn` take gradients for the actor's weights only")
-        return _matching(float(loss.detach()), want, mistakes)
+    plain_agent, batch = _loss_exercise_agent()
+    penalised_agent, _ = _loss_exercise_agent(action_l2=DDPGConfig().action_l2)
 
     def gradients() -> str | None:
-        loss = fn(agent, batch)
-        grads = torch.autograd.grad(loss, list(actor.parameters()), allow_unused=True)
+        loss = fn(plain_agent, batch)
+        grads = torch.autograd.grad(loss, list(plain_agent.actor_local.parameters()), allow_unused=True)
         if any(g is None for g in grads):
             return "the loss must depend on the actor's weights: compute actions with agent.actor_local(batch.obs)"
         return None
 
-    _exercise("check_actor_loss", [("the loss on a real batch", value), ("the actor's gradient", gradients)])
+    _exercise("check_actor_loss", [("the loss of plain DDPG (action_l2 = 0)", loss_on(plain_agent, batch)),
+                                   ("the loss with the penalty on the actions", loss_on(penalised_agent, batch)),
+                                   ("the actor's gradient", gradients)])
 
 
 def check_learn(fn: Callable) -> None:

@@ -246,6 +246,11 @@ def test_critic_loss_checker_names_what_is_wrong(wrong, reason):
 
 
 def right_actor_loss(agent, batch):
+    actions = agent.actor_local(batch.obs)
+    return -agent.critics[0](batch.obs, actions).mean() + agent.config.action_l2 * (actions ** 2).mean()
+
+
+def plain_actor_loss(agent, batch):
     return -agent.critics[0](batch.obs, agent.actor_local(batch.obs)).mean()
 
 
@@ -266,7 +271,7 @@ def actor_loss_with_backward(agent, batch):
 def test_actor_loss_checker_passes_a_right_answer_and_the_library(capsys):
     rl.check_actor_loss(right_actor_loss)
     rl.check_actor_loss(lambda agent, batch: agent.actor_loss(batch))
-    assert capsys.readouterr().out.count("all 2 checks passed") == 2
+    assert capsys.readouterr().out.count("all 3 checks passed") == 2
 
 
 @pytest.mark.parametrize("wrong, reason", [
@@ -275,6 +280,8 @@ def test_actor_loss_checker_passes_a_right_answer_and_the_library(capsys):
     (lambda agent, batch: -agent.critic_targets[0](batch.obs, agent.actor_local(batch.obs)).mean(), "not its target"),
     (lambda agent, batch: -agent.critics[0](batch.obs, agent.actor_target(batch.obs)).mean(), "agent.actor_local"),
     (lambda agent, batch: -agent.critics[0](batch.obs, agent.actor_local(batch.obs)).sum(), "mean, not sum"),
+    (plain_actor_loss, "action_l2 = 0.003: add the penalty"),
+    (lambda agent, batch: 2 * plain_actor_loss(agent, batch) - right_actor_loss(agent, batch), "pushes the actions toward"),
     (actor_loss_stepping_the_critic, "critic's weights changed"),
     (actor_loss_with_backward, "gradients into the critic"),
 ])
@@ -408,7 +415,7 @@ def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
     shipped_names = sorted(p.name for p in (root / "notebooks").glob("*.ipynb"))
     assert sorted(p.name for p in tmp_path.glob("*.ipynb")) == shipped_names  # the folder works on its own
     written = ["02_replay_buffer.ipynb", "03_exploration_noise.ipynb", "04_actor_and_critic.ipynb",
-               "05_soft_updates.ipynb", "09_your_own_ddpg.ipynb"]
+               "05_the_losses_and_the_update.ipynb", "09_your_own_ddpg.ipynb"]
     assert [line.strip() for line in done.stdout.splitlines()[1:-1]] == written
     for name in sorted(set(shipped_names) - set(written)):  # the reading notebooks keep their outputs to read
         shipped, copy = (json.loads((folder / name).read_text()) for folder in (root / "notebooks", tmp_path))
