@@ -1156,7 +1156,7 @@ def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> 
             problem = f"it raised {type(exc).__name__}: {exc}"
         if problem:
             raise AssertionError(f"{name}: {what}: {problem}")
-    print(f"{name}: all {len(checks)} checks passed")
+    print(f"{name}: all {len(checks)} checks passed" if len(checks) > 1 else f"{name}: the check passed")
 
 
 def check_replay_buffer(buffer_class: type) -> None:
@@ -1652,7 +1652,7 @@ class DDPGConfig:
     action_l2: float = 3e-3
     """Weight of a penalty on the actor's mean squared action in its loss (OpenAI Baselines' HER
     calls it action_l2); 0 is plain DDPG. It keeps the actor off the +-1 bounds, where tanh's
-    gradient vanishes and a saturated actor stops learning (one seed in three did, without it)."""
+    gradient vanishes and a saturated actor stops learning (notebook 10 counts the seeds that do)."""
     actor_hidden: tuple[int, ...] = HIDDEN_SIZES
     """Hidden layer sizes of the actor."""
     critic_hidden: tuple[int, ...] = HIDDEN_SIZES
@@ -1671,15 +1671,14 @@ class DDPGConfig:
     noise_sigma_min: float = 0.05
     """Floor under the decayed noise scale."""
     n_step: int = 3
-    """Rewards summed before bootstrapping (n-step returns, seeds/003); 1 is plain DDPG."""
+    """Rewards summed before bootstrapping (n-step returns, as D4PG uses); 1 is plain DDPG."""
     learn_every: int = 1
     """Environment steps between learning phases."""
     learn_times: int = 1
-    """Learning updates per learning phase (seeds/004 used 10 every 20 steps)."""
+    """Learning updates per learning phase (some course solutions made 10 every 20 steps)."""
     learn_slowdown: int | None = 30
     """Every this many episodes, learn half as often (learn_every doubles, up to learn_every_max):
-    updates matter most while the buffer is small, and cost most once the policy is good. None: never.
-    (30 since the original's arm: with 10, seed 0 first scored 30 at episode 43, with 30 at 29.)"""
+    updates matter most while the buffer is small, and cost most once the policy is good. None: never."""
     learn_every_max: int = 16
     """The largest learn_every that learn_slowdown reaches."""
     grad_clip: float | None = 1.0
@@ -1742,10 +1741,8 @@ class DDPGConfig:
 #: The best settings measured for one arm (`DDPGConfig(**ONE_ARM_SETTINGS)`, `train --arms 1 --set ...`):
 #: a warm-up of 20,000 random transitions, as 20 arms' one warm-up episode gives, and the noise's
 #: decay per episode stretched so that sigma falls per transition about as it does with 20 arms.
-#: With the 20-arm defaults one arm scored 2.4 over episodes 281-300; with these, 4.0, and it solved at
-#: episodes 1026, 1198 and 1631 on seeds 0, 1, 2, in about 21 minutes each (the README's results).
-#: Those runs learned without the action penalty, which came later; it stays off here until one arm
-#: has been measured with it.
+#: The runs that measured them (the README's results) learned without the action penalty, so it is
+#: off here.
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "action_l2": 0.0}
 
 

@@ -520,7 +520,7 @@ def learn_with(zero_critic=True, zero_actor=True, clip=True, joint=False, actor_
 def test_learn_checker_passes_a_right_answer_and_the_library(capsys):
     rl.check_learn(learn_with())
     rl.check_learn(lambda agent, batch: agent.learn(batch))
-    assert capsys.readouterr().out.count("all 1 checks passed") == 2
+    assert capsys.readouterr().out.count("check_learn: the check passed") == 2
 
 
 @pytest.mark.parametrize("wrong, reason", [

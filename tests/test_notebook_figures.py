@@ -117,6 +117,6 @@ def test_the_readme_gives_each_notebook_the_run_time_that_notebook_00_prints():
     printed = "".join("".join(o.get("text", "")) for c in json.loads((root / "notebooks" / "00_start_here.ipynb").read_text())["cells"]
                       for o in c.get("outputs", []))
     times = dict(re.findall(r"^(\d\d_\w+?)\s+(\d[\d.]* (?:min|s))$", printed, flags=re.M))
-    rows = re.findall(r"^\| \[\d\d · [^]]+\]\(notebooks/(\d\d_\w+)\.ipynb\) \|.*\| ([^|]*) \|$", (root / "README.md").read_text(), flags=re.M)
+    rows = re.findall(r"^\| \[\d\d · [^]]+\]\(notebooks/(\d\d_\w+)\.ipynb\) \|.*\|([^|]*)\|$", (root / "README.md").read_text(), flags=re.M)
     assert len(rows) == len(NOTEBOOKS) and len(times) == len(NOTEBOOKS) - 1
     assert {stem: time.strip() for stem, time in rows if not stem.startswith("00")} == times
