@@ -115,7 +115,7 @@ def test_ou_noise_is_correlated_in_time_and_gaussian_is_not():
     assert a.std() == pytest.approx(0.2, rel=0.1)
 
 
-def test_ou_noise_reset_and_seed():
+def test_ou_noise_repeats_from_its_seed_resets_to_zero_and_refuses_a_zero_theta():
     a, b = rl.OUNoise((3, 4), seed=5), rl.OUNoise((3, 4), seed=5)
     np.testing.assert_array_equal(a.sample(), b.sample())
     a.reset()
@@ -162,7 +162,7 @@ def test_networks_are_seeded_and_leave_the_global_generator_alone():
     assert not torch.equal(a.out.weight, c.out.weight)
 
 
-def test_batch_norm_option():
+def test_batch_norm_puts_batchnorm_layers_in_both_networks_and_keeps_their_shapes():
     actor = rl.Actor(33, 4, hidden=(32, 32), batch_norm=True, seed=0)
     critic = rl.Critic(33, 4, hidden=(32, 32), batch_norm=True, seed=0)
     assert any(isinstance(m, torch.nn.BatchNorm1d) for m in actor.modules())
@@ -303,7 +303,7 @@ def test_noise_decays_per_episode_to_its_floor():
     assert sigmas == [0.4, 0.2, 0.1, 0.1]
 
 
-def test_save_and_load_round_trip(tmp_path):
+def test_a_saved_agent_loads_acting_alike_with_its_config_episodes_and_seed(tmp_path):
     agent = rl.DDPGAgent(33, 4, 20, rl.DDPGConfig(**SMALL), seed=0)
     agent.reset()
     obs = np.ones((20, 33))

@@ -25,7 +25,7 @@ def run_episode(env, policy, seed):
     return scores, terminated, truncated
 
 
-def test_interface_sizes(env):
+def test_an_environment_has_20_arms_of_33_observations_and_4_actions_for_1000_steps(env):
     assert (env.num_arms, env.observation_size, env.action_size, env.max_steps) == (20, 33, 4, 1000)
 
 

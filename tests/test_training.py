@@ -289,7 +289,7 @@ def test_plot_scores_draws_scores_window_and_threshold():
     np.testing.assert_allclose(ax.get_lines()[1].get_ydata(), [10.0, 20.5, 33.0])
 
 
-def test_record_episode_and_gif(tmp_path):
+def test_a_recorded_episode_holds_frames_hands_and_goals_and_saves_as_a_gif(tmp_path):
     from PIL import Image
 
     env = rl.ReacherEnv(2, seed=0, max_steps=20)
