@@ -120,3 +120,22 @@ def test_the_readme_gives_each_notebook_the_run_time_that_notebook_00_prints():
     rows = re.findall(r"^\| \[\d\d · [^]]+\]\(notebooks/(\d\d_\w+)\.ipynb\) \|.*\|([^|]*)\|$", (root / "README.md").read_text(), flags=re.M)
     assert len(rows) == len(NOTEBOOKS) and len(times) == len(NOTEBOOKS) - 1
     assert {stem: time.strip() for stem, time in rows if not stem.startswith("00")} == times
+
+
+def test_the_course_reads_in_short_cells_without_the_packages_history():
+    """A markdown cell says one thing (at most 3,000 characters, but for 00's one-page algorithm),
+    the course's prose stays within 62,000 characters, and it teaches the algorithm, not how the
+    package came to be."""
+    history = re.compile(r"dynamics [12]\b|earlier arm|today's arm|this version|last session", re.I)
+    total, long_cells, narrating = 0, [], []
+    for path in NOTEBOOKS:
+        for index, cell in enumerate(json.loads(path.read_text())["cells"]):
+            if cell["cell_type"] == "markdown":
+                text = "".join(cell["source"])
+                total += len(text)
+                if len(text) > 3000 and not path.name.startswith("00"):
+                    long_cells.append((path.name, index, len(text)))
+                narrating += [(path.name, index, m.group(0)) for m in history.finditer(text)]
+    assert long_cells == [] and narrating == []
+    assert total <= 62_000, f"the notebooks' markdown holds {total:,} characters"
+    assert len((NOTEBOOKS[0].parent.parent / "README.md").read_text().splitlines()) <= 300
