@@ -10,11 +10,12 @@ One module that reads top to bottom in the order the notebooks teach it:
 5. target networks and soft updates;
 6. the DDPG agent;
 7. training and the solve criterion;
-8. evaluation, plots and pictures;
-9. using it from other code: the course's `UnityEnvironment`, and Gymnasium;
-10. where the time goes: the benchmarks;
-11. exercises for learners: the notebooks with their solutions taken out;
-12. the command line (`python reacher_lib.py --help`).
+8. checking your answers: the checkers each exercise ends with;
+9. evaluation, plots and pictures;
+10. using it from other code: the course's `UnityEnvironment`, and Gymnasium;
+11. where the time goes: the benchmarks;
+12. exercises for learners: the notebooks with their solutions taken out;
+13. the command line (`python reacher_lib.py --help`).
 
 Each section depends only on those above it.
 
@@ -29,6 +30,7 @@ import argparse
 import ast
 import collections
 import contextlib
+import copy
 import ctypes
 import dataclasses
 import functools
@@ -105,6 +107,7 @@ OBSERVATION_LAYOUT: dict[str, slice] = {
     "hand_position": slice(29, 32),  # live; the original's was a constant
     "goal_speed": slice(32, 33),  # degrees per physics step, signed
 }
+OBSERVATION_SIZE = OBSERVATION_LAYOUT["goal_speed"].stop  # 33 floats an arm
 SEGMENT_FIELDS = ("position", "quaternion", "angular_velocity", "velocity")  # each segment's 13 floats
 OBSERVATIONS = ("ours", "original")  # ReacherEnv(observation=...): our axes and live hand, or the original's numbers
 
@@ -117,12 +120,15 @@ OBSERVATION_SCALE = np.array([10, 10, 10, 1, 1, 1, 1, 5, 5, 5, 20, 20, 20] * 2 +
 #: original, torques about the world's horizontal axes on the two segments' bodies. The first two
 #: reach the shoulder's two axes, the last two the elbow's (see `ReacherEnv.torque_map`).
 ACTION_LAYOUT = ("upper segment, world x", "upper segment, world y", "forearm, world x", "forearm, world y")
+ACTION_SIZE = len(ACTION_LAYOUT)
+JOINTS_PER_ARM = 4  # the shoulder's hinges about x and then the turned y, then the elbow's
 
 # The arm as the original's colliders build it (ML-Agents 0.4.0, distances below the shoulder).
 UPPER_LENGTH = 7.0  # shoulder to elbow; the upper capsule spans 1 to 7 (centre 4)
 UPPER_CENTRE = 4.0
 FOREARM_LENGTH = 6.0  # elbow to the hand's centre; the forearm capsule spans 7 to 13 (centre 10)
 FOREARM_CENTRE = 3.0  # from the elbow
+CAPSULE_LENGTH = 6.0  # each segment's capsule end to end: 1 to 7 and 7 to 13
 SEGMENT_RADIUS = 0.5
 SEGMENT_MASS = 1.0
 HAND_RADIUS = 1.0  # the hand's sphere collider, radius 0.5 scaled by 2
@@ -136,6 +142,7 @@ ANGULAR_DRAG = 0.05  # Unity's angular drag: each physics step scales a body's a
 PHYSICS_DT = 0.02  # seconds per physics step
 GRAVITY = 9.81  # units/s^2, downwards (Unity's default)
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
+STEPS_PER_SECOND = 1 / (PHYSICS_STEPS_PER_STEP * PHYSICS_DT)  # 12.5 decisions a second of the arms' time
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
 NUM_ARMS = 20  # the course's version of the task; the original also shipped one arm
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
@@ -145,9 +152,8 @@ MAX_EPISODES = 300  # training's default budget (the default agent solves at 100
 RENDER_MODES = (None, "rgb_array", "human")  # "human" opens PyBullet's window
 ARMS_PER_BODY = 25  # arms per PyBullet multibody: its joint-array calls take fewer than 128 joints
 ARM_SPACING = 30.0  # shoulders sit on a grid this far apart: reaches are 13, never touching
-#: Version of the arm's dynamics. Checkpoints record it; one trained on another version is refused.
-#: 0: the first arm; 1: the original's masses, spans, pose, drag and a speed cap after the step;
-#: 2: PhysX's step: the speed cap before the joints, the bodies' motion projected onto them.
+#: Version of the arm's dynamics (PhysX's step of the original's arm). Checkpoints record it, and
+#: one made on another version is refused: its agent learned another arm.
 DYNAMICS_VERSION = 2
 # Each two-axis joint is two hinges joined by a gimbal ring, which the original does not have: as
 # light as PyBullet's solver allows, so that it changes nothing measurable.
@@ -175,7 +181,7 @@ def _segment_mass_properties(with_hand: bool) -> tuple[float, np.ndarray]:
     radius 1, which holds 48 % of the volume: its centre of mass sits 4.45 from the elbow, with
     3.86 about it across the arm (23.7 about the elbow), against 3.0 and 2.75 for the capsule alone.
     """
-    volume, across, along = _capsule(SEGMENT_RADIUS, 6.0)
+    volume, across, along = _capsule(SEGMENT_RADIUS, CAPSULE_LENGTH)
     centre = FOREARM_CENTRE if with_hand else UPPER_CENTRE
     parts = [(volume, centre, across, along)]
     if with_hand:
@@ -267,7 +273,7 @@ class ReacherEnv:
     segment. Each physics step is PhysX's, as the original's was: every segment first moves as a
     free body, carrying the velocity it had (the push through its inertia, gravity, an angular drag
     of 0.05), its turn is capped at 7 rad/s, and only then do the joints answer, projecting those
-    motions onto the ones they allow (`_solver_torques`). A goal sphere circles each
+    motions onto the ones they allow (`_physx_joint_torques`). A goal sphere circles each
     shoulder on a horizontal circle of radius 8, 1 unit below it, at a speed drawn per arm at reset.
 
     `observation="original"` returns the original's numbers instead of ours: Unity's axes (y up,
@@ -285,8 +291,8 @@ class ReacherEnv:
     terminal state: `terminated` is always False).
     """
 
-    observation_size = 33
-    action_size = 4
+    observation_size = OBSERVATION_SIZE
+    action_size = ACTION_SIZE
     observation_scale = OBSERVATION_SCALE
 
     def __init__(
@@ -313,7 +319,7 @@ class ReacherEnv:
         with _quiet_c_output():
             self._client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         self._build_scene()
-        self._q = self._qd = np.zeros((self.num_arms, 4))  # joint angles and speeds: the state
+        self._q = self._qd = np.zeros((self.num_arms, JOINTS_PER_ARM))  # joint angles and speeds: the state
         self._frames = self._frames_before = _arm_frames(self._q)
         self._in_goal = np.zeros(self.num_arms, dtype=bool)
         self._steps: int | None = None  # None until reset
@@ -365,7 +371,7 @@ class ReacherEnv:
         self._shoulders = np.column_stack([grid, np.zeros(n)])  # (n, 3) world positions
         groups = [range(start, min(n, start + ARMS_PER_BODY)) for start in range(0, n, ARMS_PER_BODY)]
         self._bodies = [self._build_arms(arms) for arms in groups]
-        self._joints = [list(range(4 * len(arms))) for arms in groups]  # per body
+        self._joints = [list(range(JOINTS_PER_ARM * len(arms))) for arms in groups]  # per body
         self._arm_slices = [slice(arms.start, arms.stop) for arms in groups]  # each body's rows of an (n, ...) array
         self._zero_lists = [[0.0] * len(joints) for joints in self._joints]  # no acceleration, per body
         self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
@@ -382,17 +388,18 @@ class ReacherEnv:
         """
         c = self._client
         colour = [0.9, 0.55, 0.15, 1]  # segments orange, the hand blue
-        upper_vis = pb.createVisualShape(pb.GEOM_CAPSULE, radius=SEGMENT_RADIUS, length=6.0 - 2 * SEGMENT_RADIUS,
+        cylinder = CAPSULE_LENGTH - 2 * SEGMENT_RADIUS  # PyBullet's capsule length leaves out the ends
+        upper_vis = pb.createVisualShape(pb.GEOM_CAPSULE, radius=SEGMENT_RADIUS, length=cylinder,
                                          visualFramePosition=[0, 0, UPPER_CENTRE], rgbaColor=colour,
                                          physicsClientId=c)
         fore_vis = pb.createVisualShapeArray(
             shapeTypes=[pb.GEOM_CAPSULE, pb.GEOM_SPHERE], radii=[SEGMENT_RADIUS, HAND_RADIUS],
-            lengths=[6.0 - 2 * SEGMENT_RADIUS, 0], visualFramePositions=[[0, 0, FOREARM_CENTRE], [0, 0, FOREARM_LENGTH]],
+            lengths=[cylinder, 0], visualFramePositions=[[0, 0, FOREARM_CENTRE], [0, 0, FOREARM_LENGTH]],
             rgbaColors=[colour, [0.15, 0.35, 0.95, 1]], physicsClientId=c)
         turned, x_axis, y_down = [1, 0, 0, 0], [1, 0, 0], [0, -1, 0]
         links: dict[str, list] = {k: [] for k in ("mass", "vis", "pos", "orn", "com", "parent", "axis", "inertia")}
         for i, arm in enumerate(arms):
-            first = 4 * i  # link indices of this arm: ring, upper, ring, forearm
+            first = JOINTS_PER_ARM * i  # link indices of this arm: ring, upper, ring, forearm
             for row in (
                 (_RING_MASS, -1, self._shoulders[arm], turned, 0.0, 0, x_axis, _RING_INERTIA),
                 (SEGMENT_MASS, upper_vis, [0, 0, 0], [0, 0, 0, 1], UPPER_COM, first + 1, y_down, UPPER_INERTIA),
@@ -401,7 +408,7 @@ class ReacherEnv:
             ):
                 for key, value in zip(links, row):
                     links[key].append(value)
-        count = 4 * len(arms)
+        count = JOINTS_PER_ARM * len(arms)
         body = pb.createMultiBody(
             baseMass=0, basePosition=[0, 0, 0],
             linkMasses=links["mass"], linkCollisionShapeIndices=[-1] * count,
@@ -414,7 +421,7 @@ class ReacherEnv:
             pb.changeDynamics(body, link, localInertiaDiagonal=np.broadcast_to(inertia, 3).tolist(),
                               physicsClientId=c)
         # PyBullet's own drag on a multibody is quadratic in the speed; the original's is linear, so
-        # it is switched off here and applied as a torque on each body (`_solver_torques`).
+        # it is switched off here and applied as a torque on each body (`_free_turn`).
         pb.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
         # Joints come with a velocity motor that would brake them; switch it off for torque control.
         pb.setJointMotorControlArray(body, joints, pb.VELOCITY_CONTROL, forces=[0.0] * count, physicsClientId=c)
@@ -432,7 +439,7 @@ class ReacherEnv:
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
         n = self.num_arms
-        self._q, self._qd = np.zeros((n, 4)), np.zeros((n, 4))
+        self._q, self._qd = np.zeros((n, JOINTS_PER_ARM)), np.zeros((n, JOINTS_PER_ARM))
         self._frames = self._frames_before = _arm_frames(self._q)
         self._write_joint_states()
         start = self.np_random.integers(0, 360, n).astype(np.float64)  # whole degrees, as Random.Range(0, 360)
@@ -461,14 +468,7 @@ class ReacherEnv:
         substeps = PHYSICS_STEPS_PER_STEP
         long_axes = np.empty((substeps, 2, 3, self.num_arms))
         for k in range(substeps):
-            # PhysX's step as joint torques (`_solver_torques`), plus the torques with which PyBullet's
-            # step would bring in its own gravity and velocity products, so that it does not. The
-            # pushes are about the world's axes, so their map to the joints follows the pose.
-            torques = _solver_torques(self._frames_before, self._frames, self._qd, pushes)
-            self._write_torques(torques + self._inverse_dynamics(self._q, self._qd, self._zero_lists))
-            pb.stepSimulation(physicsClientId=self._client)
-            self._read_joint_states()
-            self._frames_before, self._frames = self._frames, _arm_frames(self._q)
+            self._physics_step(pushes)
             long_axes[k] = self._frames.long_axes
         self._physics_steps += substeps
         self._steps += 1
@@ -484,6 +484,17 @@ class ReacherEnv:
         obs = self._observe()
         self.step_seconds += time.perf_counter() - start
         return obs, reward, terminated, truncated, {"goal_distance": distance[-1]}
+
+    def _physics_step(self, pushes: np.ndarray) -> None:
+        """One physics step of PHYSICS_DT as PhysX takes it (`_physx_joint_torques`), for world pushes
+        (2, 3, n) on the bodies: PyBullet is given those torques plus the ones that cancel its own
+        gravity and velocity products, steps, and the arms' state and frames are read back. The
+        pushes are about the world's axes, so their map to the joints follows the pose."""
+        torques = _physx_joint_torques(self._frames_before, self._frames, self._qd, pushes)
+        self._write_torques(torques + self._inverse_dynamics(self._q, self._qd, self._zero_lists))
+        pb.stepSimulation(physicsClientId=self._client)
+        self._read_joint_states()
+        self._frames_before, self._frames = self._frames, _arm_frames(self._q)
 
     def bare_physics_step(self, joint_torques: np.ndarray, read_state: bool = False) -> None:
         """Set joint torques (num_arms, 4) and advance PyBullet one physics step, and nothing else:
@@ -539,8 +550,8 @@ class ReacherEnv:
         states = []
         for body, joints in zip(self._bodies, self._joints):
             states += pb.getJointStates(body, joints, physicsClientId=self._client)
-        self._q = np.fromiter(map(_ANGLE, states), float, len(states)).reshape(self.num_arms, 4)
-        self._qd = np.fromiter(map(_SPEED, states), float, len(states)).reshape(self.num_arms, 4)
+        self._q = np.fromiter(map(_ANGLE, states), float, len(states)).reshape(self.num_arms, JOINTS_PER_ARM)
+        self._qd = np.fromiter(map(_SPEED, states), float, len(states)).reshape(self.num_arms, JOINTS_PER_ARM)
 
     def _write_joint_states(self) -> None:
         for body, joints, arms in zip(self._bodies, self._joints, self._arm_slices):
@@ -573,7 +584,7 @@ class ReacherEnv:
         self._check_open()
         if self._steps is None:
             raise RuntimeError("call reset() before set_joint_states()")
-        expected = (self.num_arms, 4)
+        expected = (self.num_arms, JOINTS_PER_ARM)
         q, qd = (np.asarray(x, dtype=np.float64) for x in (q, qd))
         if q.shape != expected or qd.shape != expected or not (np.isfinite(q).all() and np.isfinite(qd).all()):
             raise ValueError(f"q and qd must be finite arrays of shape {expected} (arms, joints), "
@@ -605,7 +616,7 @@ class ReacherEnv:
         for body, arms, qdd in zip(self._bodies, self._arm_slices, qdd_lists):
             tau += pb.calculateInverseDynamics(body, q[arms].ravel().tolist(), qd[arms].ravel().tolist(), qdd,
                                                physicsClientId=self._client)
-        return np.array(tau).reshape(self.num_arms, 4)
+        return np.array(tau).reshape(self.num_arms, JOINTS_PER_ARM)
 
     # -- pictures and lifetime -----------------------------------------------------------------
 
@@ -715,7 +726,7 @@ _ANGLE, _SPEED = operator.itemgetter(0), operator.itemgetter(1)  # of a PyBullet
 
 def _arm_frames(q: np.ndarray) -> _ArmFrames:
     (c0, c1, c2, c3), (s0, s1, s2, s3) = np.cos(q).T, np.sin(q).T
-    axes = np.zeros((3, 4, len(q)))
+    axes = np.zeros((3, JOINTS_PER_ARM, len(q)))
     axes[0, 0] = 1.0  # the world's x
     axes[1, 1], axes[2, 1] = c0, s0  # the shoulder's second axis, Rx(q0) y
     axes[0, 2], axes[1, 2], axes[2, 2] = c1, s0 * s1, -c0 * s1  # the upper segment's hinge frame's x
@@ -741,7 +752,7 @@ def _jacobian(axes: np.ndarray, upper_z: np.ndarray, forearm_z: np.ndarray) -> n
     arms[:, 2:4] = (-UPPER_LENGTH * upper_z + from_elbow)[:, None]
     arms[:, 4:] = from_elbow[:, None]
     moves = _cross(axes[:, _MOVING_AXES], arms)
-    jacobian = np.zeros((4, 3, 4, n))
+    jacobian = np.zeros((4, 3, JOINTS_PER_ARM, n))
     jacobian[0, :, :2], jacobian[1, :, :2] = moves[:, :2], axes[:, :2]
     jacobian[2], jacobian[3] = moves[:, 2:], axes
     return jacobian
@@ -765,50 +776,91 @@ def _action_torques(actions: np.ndarray) -> np.ndarray:
     return pushes
 
 
+# -- PhysX's step, in its order (REACHER_REFERENCE.md, "How PhysX steps a body") ----------------
+#
+# A body's motion is a (4, 3, n) array of row blocks, as J's rows: the upper segment's velocity v
+# (of its centre of mass) and turn w, then the forearm's; world axes, one column per arm.
+# `_VELOCITIES` and `_TURNS` pick the v and the w rows of both bodies, (2, 3, n) each.
+
+_VELOCITIES, _TURNS = slice(0, None, 2), slice(1, None, 2)
+
 # The two bodies' inertias about their centres of mass, across and along the segment, (2, 1, 1):
 # in the world I = across 1 + (along - across) z z^T, and I^-1 = 1 / across + (1 / along - 1 / across) z z^T.
 _ACROSS = np.array([UPPER_INERTIA[0], FOREARM_INERTIA[0]])[:, None, None]
 _ALONG = np.array([UPPER_INERTIA[2], FOREARM_INERTIA[2]])[:, None, None]
 _ALONG_EXTRA, _ALONG_EXTRA_INVERSE = _ALONG - _ACROSS, 1 / _ALONG - 1 / _ACROSS
+_DRAG_PER_STEP = 1.0 - ANGULAR_DRAG * PHYSICS_DT  # the factor on a body's turn each physics step
+_AT_REST = 1e-300  # the smallest squared turn the cap divides by: a body at rest is not capped
 
 
-def _solver_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, pushes: np.ndarray) -> np.ndarray:
-    """Joint torques (n, 4) that turn a PyBullet step of the arms into the step PhysX takes, in its
-    order, once PyBullet's own velocity products and gravity are cancelled (`ReacherEnv.step`
-    adds the torques that cancel them).
+def _physx_joint_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray, pushes: np.ndarray) -> np.ndarray:
+    """Joint torques (n, 4) that make one PyBullet step PhysX's step of the arms, for world pushes
+    (2, 3, n) on the two bodies, joint speeds qd (n, 4), and the poses of the last step (`before`)
+    and of now (`frames`).
 
-    PhysX holds each body's own velocity, which its last step left compatible with the joints of
-    the pose before (`before`): V = J_before qd. It first moves each body as if it were free, its
-    unconstrained velocity U: gravity on v, and on w the push through the body's world inertia
-    tensor, then the angular drag, then the speed cap on the whole vector,
-
-        U = (v + g dt,  clamp_7((w + dt I^-1 push) (1 - 0.05 dt))),
-
-    and only then lets the joint solver project U onto the motions the joints allow now: joint
-    speeds qd' = M^-1 J^T Mb U, the kinetic-energy projection (Mb the bodies' masses and inertias,
-    M = J^T Mb J). Two things follow. A segment's inertia along its long axis is 15-30 times
-    smaller than across it, so a push with a part along a tilted segment spins it up along its axis;
-    the clamp shortens the whole turn, swing included, and the joint takes the spin out. And the
-    part of V that the new pose's joints cannot hold (a fast swing's velocity points off its
-    circle a step later) is lost: fast motion is damped, by about (w dt)^2 of its energy a step.
-
-    PyBullet's step from qd is qd + dt M^-1 (torque - velocity products - gravity); with those two
-    cancelled, the torque J^T Mb (U - J qd) / dt lands it exactly on the projection of U.
-    Both bodies go through each line at once: arrays (2, 3, n), upper segment first.
+    PhysX holds each body's own motion, which its last step left compatible with the joints of the
+    pose before: V = J_before qd. Then, in its order: the free bodies' motion (the push through
+    each body's world inertia, gravity, the drag), the speed cap, the projection onto the joints.
+    Two things follow. A segment's inertia along its long axis is 15-30 times smaller than across
+    it, so a push with a part along a tilted segment spins it up along its axis; the cap shortens
+    the whole turn, swing included, and the joint takes the spin out. And the part of V that the
+    new pose's joints cannot hold (a fast swing's velocity points off its circle a step later) is
+    lost: fast motion is damped, by about (w dt)^2 of its energy a step.
     """
-    speeds = qd.T  # (4, n)
-    carried = (before.jacobian * speeds).sum(axis=2)  # (4, 3, n): v, w of each body, as PhysX holds them
-    now = (frames.jacobian * speeds).sum(axis=2)  # the same joint speeds in the pose of now
+    carried = _body_motion(before.jacobian, qd)
+    now = _body_motion(frames.jacobian, qd)
     z = frames.long_axes
-    u = carried[1::2] + PHYSICS_DT * (pushes / _ACROSS + _ALONG_EXTRA_INVERSE * (z * pushes).sum(axis=1)[:, None] * z)
-    u *= 1.0 - ANGULAR_DRAG * PHYSICS_DT
-    u *= np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / np.maximum((u * u).sum(axis=1), 1e-300)))[:, None]
-    turn = u - now[1::2]
+    free_turn = _speed_cap(_free_turn(carried[_TURNS], pushes, z))
+    return _projection_torques(frames.jacobian, carried, now, free_turn, z)
+
+
+def _body_motion(jacobian: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """The bodies' motion (4, 3, n), J qd, for joint speeds qd (n, 4) in the pose of `jacobian`."""
+    return (jacobian * qd.T).sum(axis=2)
+
+
+def _free_turn(turn: np.ndarray, pushes: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """PhysX's steps 1 and 2 for the turns (2, 3, n): each body as if it were free, the push through
+    its full world inertia, w + dt I^-1 push, then the angular drag. Gravity, step 2 for the
+    velocities, only moves the centres of mass: it enters `_projection_torques` as a force."""
+    return (turn + PHYSICS_DT * _inverse_inertia_times(pushes, z)) * _DRAG_PER_STEP
+
+
+def _speed_cap(turn: np.ndarray) -> np.ndarray:
+    """PhysX's step 3: each body's turn (2, 3, n) shortened to MAX_ANGULAR_SPEED where it is longer,
+    the whole vector, its spin along the segment included."""
+    squared = np.maximum((turn * turn).sum(axis=1), _AT_REST)
+    return turn * np.sqrt(np.minimum(1.0, MAX_ANGULAR_SPEED**2 / squared))[:, None]
+
+
+def _projection_torques(jacobian: np.ndarray, carried: np.ndarray, now: np.ndarray, free_turn: np.ndarray,
+                        z: np.ndarray) -> np.ndarray:
+    """PhysX's step 4 as joint torques (n, 4) for PyBullet: the joint solver's answer, the
+    projection of the free bodies' motion U onto the motions the joints allow now, joint speeds
+    qd' = M^-1 J^T Mb U (Mb the bodies' masses and inertias, M = J^T Mb J, the kinetic-energy
+    projection). PyBullet's step takes qd to qd + dt M^-1 torque (once its own velocity products
+    and gravity are cancelled), so it supplies M^-1: the torque J^T Mb (U - J qd) / dt lands it
+    exactly on qd'.
+
+    `carried` is the motion the bodies hold from the last step, `now` the joints' speeds in the
+    pose of now (J qd); U is `carried` with the free turns and gravity, so that a body's force is
+    m (v - J qd) / dt + m g, and its torque I (w_free - J qd) / dt.
+    """
     wrenches = np.empty_like(now)  # force at the centre of mass and torque, each body: Mb (U - J qd) / dt
-    wrenches[1::2] = (_ACROSS * turn + _ALONG_EXTRA * (z * turn).sum(axis=1)[:, None] * z) / PHYSICS_DT
-    wrenches[0::2] = SEGMENT_MASS / PHYSICS_DT * (carried[0::2] - now[0::2])
-    wrenches[0::2, 2] -= SEGMENT_MASS * GRAVITY
-    return (frames.jacobian * wrenches[:, :, None]).sum(axis=(0, 1)).T  # J^T wrenches
+    wrenches[_TURNS] = _inertia_times(free_turn - now[_TURNS], z) / PHYSICS_DT
+    wrenches[_VELOCITIES] = SEGMENT_MASS / PHYSICS_DT * (carried[_VELOCITIES] - now[_VELOCITIES])
+    wrenches[_VELOCITIES, 2] -= SEGMENT_MASS * GRAVITY
+    return (jacobian * wrenches[:, :, None]).sum(axis=(0, 1)).T  # J^T wrenches
+
+
+def _inertia_times(turn: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """I w for turns w (2, 3, n) of the two bodies, whose long axes are z (2, 3, n), world axes."""
+    return _ACROSS * turn + _ALONG_EXTRA * (z * turn).sum(axis=1)[:, None] * z
+
+
+def _inverse_inertia_times(torque: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """I^-1 t for torques t (2, 3, n) on the two bodies, whose long axes are z (2, 3, n)."""
+    return torque / _ACROSS + _ALONG_EXTRA_INVERSE * (z * torque).sum(axis=1)[:, None] * z
 
 
 def _torque_map(q: np.ndarray) -> np.ndarray:
@@ -836,7 +888,7 @@ def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames, rest_turn
     in the observation's meaning (SEGMENT_FIELDS), each (n, 3) or (n, 4), positions relative to
     the shoulder, velocities of the centres of mass. A body is its hinge frame turned by
     `rest_turn` about x: pi, or the original's float32 half turn."""
-    v_upper, spin_upper, v_forearm, spin_forearm = (frames.jacobian * qd.T).sum(axis=2).transpose(0, 2, 1)
+    v_upper, spin_upper, v_forearm, spin_forearm = _body_motion(frames.jacobian, qd).transpose(0, 2, 1)
     elbow = -UPPER_LENGTH * frames.upper_z
     turn_upper = _quaternion_of_hinges(q[:, 0] + rest_turn, -q[:, 1])  # K Rx(t) = Rx(q0 + t) Ry(-q1)
     turn_forearm = _quaternion_product(turn_upper, _quaternion_of_hinges(q[:, 2], -q[:, 3]))
@@ -860,7 +912,8 @@ def _unity_map() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     kinds = {"quaternion": ([0, 2, 1, 3], [-1, -1, -1, 1]), "angular_velocity": ([0, 2, 1], [-1, -1, -1]),
              "goal_speed": ([0], [-1])}
-    index, sign, zero = np.arange(33), np.ones(33, dtype=np.float32), np.zeros(33, dtype=np.float32)
+    size = OBSERVATION_SIZE
+    index, sign, zero = np.arange(size), np.ones(size, dtype=np.float32), np.zeros(size, dtype=np.float32)
     for name, where in OBSERVATION_LAYOUT.items():
         order, signs = next((kind for end, kind in kinds.items() if name.endswith(end)), ([0, 2, 1], [1, 1, 1]))
         index[where] = where.start + np.array(order)
@@ -908,7 +961,7 @@ def _rotate_into_upper_frame(v: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.
 def arm_forward_kinematics(q: np.ndarray) -> np.ndarray:
     """Hand positions (..., 3) relative to the shoulders for joint angles q (..., 4) in action order."""
     q = np.asarray(q, dtype=np.float64)
-    return _hand_positions(_arm_frames(q.reshape(-1, 4))).reshape(q.shape[:-1] + (3,))
+    return _hand_positions(_arm_frames(q.reshape(-1, JOINTS_PER_ARM))).reshape(q.shape[:-1] + (3,))
 
 
 def arm_inverse_kinematics(target: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
@@ -1137,104 +1190,6 @@ class NStepReturns:
         return first_obs, first_actions, returns, next_obs, ~alive, np.full(len(returns), self.gamma**self.n)
 
 
-def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
-    """Run an exercise's checks in order; each returns None when right, else what is wrong.
-
-    Raises AssertionError on the first wrong answer, saying in words what is wrong; prints one
-    line when everything is right. A blank left by `python reacher_lib.py exercises` (its
-    `raise NotImplementedError`) is "not written yet", not a traceback from inside the check.
-    """
-    for what, check in checks:
-        try:
-            problem = check()
-        except AssertionError:
-            raise
-        except NotImplementedError as exc:
-            raise AssertionError(f"{name}: not written yet: {exc or 'replace raise NotImplementedError by your code'}"
-                                 ) from None
-        except Exception as exc:  # the learner's code crashed: say where, in their words
-            problem = f"it raised {type(exc).__name__}: {exc}"
-        if problem:
-            raise AssertionError(f"{name}: {what}: {problem}")
-    print(f"{name}: all {len(checks)} checks passed" if len(checks) > 1 else f"{name}: the check passed")
-
-
-def check_replay_buffer(buffer_class: type) -> None:
-    """Check a learner's ring buffer class against `ReplayBuffer`'s behaviour.
-
-    `buffer_class(capacity, obs_size, action_size, seed)` must offer `add(obs, actions, rewards,
-    next_obs, terminated, discounts)` for a batch of arms, `sample(batch_size)` returning a Batch of float32
-    tensors, and `len()`. Raises AssertionError saying what is wrong.
-    """
-    def filled(capacity: int, count: int, seed: int = 0):
-        buffer = buffer_class(capacity, 3, 2, seed)
-        for start in range(1, count + 1, 20):  # transition k holds k in every field, from 1: an empty row reads 0
-            ids = np.arange(start, start + 20, dtype=np.float32)
-            buffer.add(np.repeat(ids[:, None], 3, 1), np.repeat(ids[:, None], 2, 1), ids,
-                       np.repeat(ids[:, None], 3, 1) + 0.5, np.zeros(20), np.full(20, 0.99))
-        return buffer
-
-    def counts() -> str | None:
-        buffer = filled(100, 40)
-        if len(buffer) != 40:
-            return f"after adding 2 x 20 arms to an empty buffer, len() is {len(buffer)}, expected 40"
-        return None
-
-    def wraps() -> str | None:
-        buffer = filled(50, 80)
-        if len(buffer) != 50:
-            return f"after 80 transitions into a buffer of capacity 50, len() is {len(buffer)}, expected 50"
-        seen = set()
-        for _ in range(20):
-            seen.update(np.asarray(buffer.sample(50).rewards).astype(int).tolist())
-        if min(seen) < 31:
-            return (f"transition {min(seen)} was sampled, but only the newest 50 (31 to 80) should be left:"
-                    " a full buffer must overwrite its oldest entries")
-        if len(seen) < 40:
-            return f"sampling 1000 times from 50 stored transitions found only {len(seen)} different ones"
-        return None
-
-    def filling() -> str | None:
-        buffer = filled(100, 40)
-        rewards = np.concatenate([np.asarray(buffer.sample(40).rewards) for _ in range(50)])
-        if (rewards == 0).any():
-            return ("a buffer holding 40 of its 100 rows sampled an empty row: while it fills, draw rows"
-                    " only from the len() rows that hold transitions, not from the whole capacity")
-        if len(set(rewards.astype(int).tolist())) < 35:
-            return "sampling 2000 times from 40 stored transitions missed some: draw uniformly from all of them"
-        return None
-
-    def batch_shape() -> str | None:
-        batch = filled(100, 100).sample(32)
-        for name, shape in (("obs", (32, 3)), ("actions", (32, 2)), ("rewards", (32,)),
-                            ("next_obs", (32, 3)), ("terminated", (32,)), ("discounts", (32,))):
-            value = getattr(batch, name, None)
-            if not isinstance(value, torch.Tensor):
-                return f"sample(32).{name} should be a torch tensor, got {type(value).__name__}"
-            if tuple(value.shape) != shape or value.dtype != torch.float32:
-                return f"sample(32).{name} should be float32 of shape {shape}, got {value.dtype} {tuple(value.shape)}"
-        if not torch.equal(batch.obs[:, 0], batch.rewards) or not torch.equal(batch.next_obs[:, 0], batch.rewards + 0.5):
-            return "the fields of one sampled row come from different transitions: use one index for all"
-        return None
-
-    def too_many() -> str | None:
-        try:
-            filled(100, 20).sample(21)
-        except ValueError:
-            return None
-        return "sample(21) from a buffer holding 20 should raise ValueError"
-
-    def seeded() -> str | None:
-        a, b = filled(100, 100, seed=7).sample(16), filled(100, 100, seed=7).sample(16)
-        if not torch.equal(a.rewards, b.rewards):
-            return "two buffers with the same seed sampled differently: draw from np.random.default_rng(seed)"
-        return None
-
-    _exercise("check_replay_buffer", [("counting", counts), ("sampling while it fills", filling),
-                                      ("wrapping around", wraps), ("the sampled batch", batch_shape),
-                                      ("sampling too many", too_many), ("seeding", seeded)])
-
-
 # ---------------------------------------------------------------------------
 # 3. Exploration noise
 # ---------------------------------------------------------------------------
@@ -1302,71 +1257,6 @@ class GaussianNoise:
 
     def sample(self) -> np.ndarray:
         return self.sigma * self.rng.standard_normal(self.shape)
-
-
-def check_ou_step(ou_step: Callable) -> None:
-    """Check a learner's `ou_step(state, mu, theta, sigma, rng) -> new_state`, one OU step.
-
-    new_state = state + theta * (mu - state) + sigma * standard normal noise of state's shape,
-    drawn from `rng`. Raises AssertionError saying what is wrong.
-    """
-    def pull() -> str | None:
-        state = np.array([[1.0, -2.0], [0.5, 0.0]])
-        got = np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.0, np.random.default_rng(0)))
-        want = state + 0.15 * (0.0 - state)
-        if got.shape != state.shape:
-            return f"the new state has shape {got.shape}, expected the state's shape {state.shape}"
-        if not np.allclose(got, want):
-            return (f"with sigma = 0 (no noise) the step from {state.tolist()} should be {want.tolist()}, got"
-                    f" {np.round(got, 3).tolist()}: the pull is theta * (mu - state), the noise is scaled by sigma")
-        return None
-
-    def toward_mu() -> str | None:
-        got = float(np.asarray(ou_step(np.array([0.0]), 2.0, 0.5, 0.0, np.random.default_rng(0)))[0])
-        return None if np.isclose(got, 1.0) else f"from 0 toward mu = 2 with theta 0.5 the state should be 1, got {got}"
-
-    def statistics() -> str | None:
-        rng = np.random.default_rng(1)
-        state = np.zeros((20, 4))
-        samples = []
-        for _ in range(3000):
-            state = np.asarray(ou_step(state, 0.0, 0.15, 0.2, rng), dtype=float)
-            samples.append(state.copy())
-        samples = np.array(samples[300:])
-        if abs(samples.mean()) > 0.05:
-            return (f"the noise drifts: its long-run mean is {samples.mean():.2f}, not 0. Uniform draws in [0, 1)"
-                    " (the course code's bug) do this; use rng.standard_normal")
-        spread, want = samples.std(), 0.2 / math.sqrt(1 - 0.85**2)
-        if not 0.85 * want < spread < 1.15 * want:
-            return f"the long-run spread is {spread:.3f}, expected about {want:.3f}: are the draws standard normal?"
-        corr = np.corrcoef(samples.reshape(len(samples), -1).T)[~np.eye(80, dtype=bool)]
-        if np.abs(corr).max() > 0.3:
-            return "different arms or actions move together: draw an independent number for every entry"
-        return None
-
-    def fresh() -> str | None:
-        rng, state = np.random.default_rng(3), np.zeros((20, 4))
-        first, second = (np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.2, rng)) for _ in range(2))
-        if np.array_equal(first, second):
-            return ("two calls with one generator gave the same noise: draw new numbers from `rng` on every call"
-                    " (a generator made inside the step repeats the same numbers)")
-        return None
-
-    def from_rng() -> str | None:
-        state = np.linspace(-1, 1, 80).reshape(20, 4)
-        got = [np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.2, np.random.default_rng(5))) for _ in range(2)]
-        if not np.array_equal(got[0], got[1]):
-            return ("two calls with generators of the same seed gave different noise: draw from the `rng`"
-                    " you are given (np.random's global functions ignore it)")
-        want = state + 0.15 * (0.0 - state) + 0.2 * np.random.default_rng(5).standard_normal(state.shape)
-        if not np.allclose(got[0], want):
-            return ("the noise does not come from the `rng` you are given: draw it as"
-                    " rng.standard_normal(state.shape), once per entry")
-        return None
-
-    _exercise("check_ou_step", [("the pull toward mu", pull), ("a mu other than 0", toward_mu),
-                                ("fresh noise every step", fresh), ("the noise", statistics),
-                                ("drawing from rng", from_rng)])
 
 
 # ---------------------------------------------------------------------------
@@ -1474,66 +1364,6 @@ def td_target(rewards: torch.Tensor, next_q: torch.Tensor, terminated: torch.Ten
     return rewards + discounts * (1.0 - terminated) * next_q
 
 
-def check_td_target(fn: Callable) -> None:
-    """Check a learner's n-step TD target `fn(rewards, terminated, next_q, gamma) -> y`.
-
-    rewards and terminated are (B, n) tensors: the n rewards of each transition's window and
-    whether each of its steps ended the episode; next_q (B,) is the target networks' value of the
-    state n steps on. y (B,) = sum over k of gamma^k r_k, counting rewards up to and including the
-    first terminal step, plus gamma^n next_q if no step of the window was terminal. With n = 1 it
-    is the one-step target r + gamma (1 - terminated) next_q. The checker writes the formula out
-    itself, so that an edit of the library cannot change what a learner is graded against.
-    Raises AssertionError saying what is wrong.
-    """
-    def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None,
-               terminal_reward=True):
-        alive, y = torch.ones(len(q)), torch.zeros(len(q))
-        for k in range(r.shape[1]):
-            still = alive * (1.0 - done[:, k])
-            y = y + ((alive if terminal_reward else still) if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
-            alive = still
-        return y + (alive if stop_bootstrap else 1.0) * (gamma ** r.shape[1] if bootstrap is None else bootstrap) * q
-
-    mistakes = [
-        (dict(stop_bootstrap=False), "a window that reaches a terminal state must not bootstrap: multiply"
-                                     " gamma^n next_q by 1 only if no step of it was terminal"),
-        (dict(stop_rewards=False), "rewards after an episode's terminal step belong to the next episode:"
-                                   " stop adding rewards after the first terminal step"),
-        (dict(discount_rewards=False), "reward k of the window is worth gamma^k r_k: discount each reward"),
-        (dict(terminal_reward=False), "the reward of the step that ends the episode still counts: add r_k, then stop"
-                                      " (with n = 1, y = r + gamma (1 - terminated) next_q, not (1 - terminated)"
-                                      " (r + gamma next_q))"),
-        ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
-    ]
-
-    def case(r: list, done: list, gamma: float, meaning: str) -> Callable[[], str | None]:
-        def check() -> str | None:
-            rewards, terminated = torch.tensor(r), torch.tensor(done)
-            q = torch.tensor([10.0, -4.0, 3.0, 1.0])
-            got = torch.as_tensor(fn(rewards.clone(), terminated.clone(), q.clone(), gamma), dtype=torch.float32)
-            if tuple(got.shape) != (4,):
-                return f"{meaning}: y should have shape (4,), one target per transition, got {tuple(got.shape)}"
-            want = target(rewards, terminated, q, gamma)
-            if torch.allclose(got, want):
-                return None
-            for change, message in mistakes:
-                change = dict(bootstrap=gamma) if change == "gamma" else change
-                if torch.allclose(got, target(rewards, terminated, q, gamma, **change)):
-                    return f"{meaning}: {message}"
-            return f"{meaning}: expected {want.tolist()}, got {got.tolist()}"
-        return check
-
-    one_step = [[1.0], [0.5], [0.0], [2.0]]
-    window = [[1.0, 0.5, 2.0], [0.0, 1.0, 1.0], [0.5, 0.5, 0.5], [2.0, 0.0, 1.0]]
-    _exercise("check_td_target", [
-        ("one step, nothing terminated", case(one_step, [[0.0]] * 4, 0.9, "n = 1, no terminal state")),
-        ("one step, terminal states", case(one_step, [[1.0], [0.0], [1.0], [0.0]], 0.9, "n = 1, transitions 0 and 2 terminal")),
-        ("three steps, nothing terminated", case(window, [[0.0] * 3] * 4, 0.9, "n = 3, no terminal state")),
-        ("three steps, terminal states", case(window, [[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 0]], 0.5,
-                                              "n = 3, gamma 0.5, terminal states inside the windows")),
-    ])
-
-
 # ---------------------------------------------------------------------------
 # 5. Target networks and soft updates
 # ---------------------------------------------------------------------------
@@ -1578,52 +1408,6 @@ def _polyak(pairs: _TensorPairs, tau: float) -> None:
             torch._foreach_lerp_(pairs.targets, pairs.sources, tau)  # t + tau * (l - t), every tensor at once
         for t, l in pairs.counters:
             t.copy_(l)
-
-
-def check_soft_update(fn: Callable) -> None:
-    """Check a learner's `fn(local, target, tau)` against `soft_update`.
-
-    It must move every target parameter to tau * local + (1 - tau) * target, in place, without
-    touching the local network and without recording gradients. Raises AssertionError saying what
-    is wrong.
-    """
-    def nets() -> tuple[nn.Module, nn.Module]:
-        return Actor(5, 2, hidden=(4,), seed=0), Actor(5, 2, hidden=(4,), seed=1)
-
-    def formula(tau: float) -> Callable[[], str | None]:
-        def check() -> str | None:
-            local, target = nets()
-            before = [p.detach().clone() for p in target.parameters()]
-            local_before = [p.detach().clone() for p in local.parameters()]
-            try:
-                fn(local, target, tau)
-            except RuntimeError as exc:
-                if "in-place" in str(exc):
-                    return "an in-place change of a parameter needs `with torch.no_grad():` around it"
-                raise
-            if any(not torch.equal(p, b) for p, b in zip(local.parameters(), local_before)):
-                return "the local network changed: only the target should move (are local and target swapped?)"
-            for p, b, l in zip(target.parameters(), before, local.parameters()):
-                want = tau * l + (1 - tau) * b
-                if torch.allclose(p, (1 - tau) * l + tau * b) and not torch.allclose(p, want):
-                    return f"with tau = {tau} the target moved {1 - tau:g} of the way: tau weighs the local network"
-                if not torch.allclose(p, want):
-                    return f"with tau = {tau} a target parameter should be tau * local + (1 - tau) * target"
-            return None
-        return check
-
-    def in_place() -> str | None:
-        local, target = nets()
-        params = list(target.parameters())
-        fn(local, target, 0.5)
-        if any(a is not b for a, b in zip(params, target.parameters())):
-            return "the target's parameters were replaced by new tensors: update them in place (p.copy_ or p.lerp_)"
-        if any(p.grad_fn is not None or not p.requires_grad for p in target.parameters()):
-            return "the target's parameters now carry autograd history: do the update inside torch.no_grad()"
-        return None
-
-    _exercise("check_soft_update", [("tau = 0.1", formula(0.1)), ("tau = 1 (a copy)", formula(1.0)),
-                                    ("tau = 0 (no change)", formula(0.0)), ("in place, no gradients", in_place)])
 
 
 # ---------------------------------------------------------------------------
@@ -2008,8 +1792,8 @@ class DDPGAgent:
         state = _load_checkpoint(path)
         try:
             cls._check_format(state)
-            seed = state.get("seed") if seed is None else seed  # not recorded before December 2026
-            # Checkpoints from before action_l2 existed were trained without the penalty.
+            seed = state.get("seed") if seed is None else seed  # None: a checkpoint that holds no seed
+            # A checkpoint whose config has no action_l2 was trained without the penalty.
             agent = cls(*state["sizes"], DDPGConfig(**{"action_l2": 0.0, **state["config"]}), seed=seed)
             agent.load_state_dict(state)
         except ValueError as exc:
@@ -2048,303 +1832,6 @@ def _load_checkpoint(path: str | os.PathLike) -> dict:
     if not isinstance(state, dict) or "format" not in state:
         raise ValueError(f"{path} is not a reacher_lib checkpoint")
     return state
-
-
-# -- exercises: the two losses ------------------------------------------------------------------
-
-
-def _loss_exercise_agent(action_l2: float = 0.0) -> tuple[DDPGAgent, Batch]:
-    """A small agent whose target networks differ from its networks, and a batch of 64 transitions
-    with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
-    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0,
-                        action_l2=action_l2)
-    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
-                      obs_scale=OBSERVATION_SCALE)
-    other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,
-                      obs_scale=OBSERVATION_SCALE)
-    hard_update(other.actor_local, agent.actor_target)  # targets that visibly differ from the networks
-    hard_update(other.critics[0], agent.critic_targets[0])
-    with torch.no_grad():  # and outputs of a trained network's size: a new one's last layer keeps them near 0
-        for network in (agent.actor_local, agent.actor_target, agent.critics[0], agent.critic_targets[0]):
-            network.out.weight.mul_(200.0)
-            network.out.bias.mul_(200.0)
-    rng = np.random.default_rng(0)
-    size = (64, ReacherEnv.observation_size)
-    batch = Batch(torch.as_tensor(rng.normal(size=size) * OBSERVATION_SCALE, dtype=torch.float32),
-                  torch.as_tensor(rng.uniform(-1, 1, (64, ReacherEnv.action_size)), dtype=torch.float32),
-                  torch.as_tensor(rng.choice([0.0, 0.04, 0.1], 64), dtype=torch.float32),
-                  torch.as_tensor(rng.normal(size=size) * OBSERVATION_SCALE, dtype=torch.float32),
-                  torch.as_tensor(rng.random(64) < 0.25, dtype=torch.float32),
-                  torch.as_tensor(np.where(rng.random(64) < 0.5, config.gamma**3, config.gamma), dtype=torch.float32))
-    return agent, batch
-
-
-def _matching(got: float, want: float, mistakes: list[tuple[float, str]]) -> str | None:
-    """None if `got` is `want`; else the message of the first mistake whose value it is."""
-    if math.isclose(got, want, rel_tol=1e-4, abs_tol=1e-9):
-        return None
-    for wrong, message in mistakes:
-        if math.isclose(got, wrong, rel_tol=1e-4, abs_tol=1e-9):
-            return message
-    return f"expected {want:.6g} on the checker's batch, got {got:.6g}"
-
-
-def _parameters_changed(modules: list[nn.Module], before: list[torch.Tensor]) -> bool:
-    return any(not torch.equal(p, b) for p, b in zip([p for m in modules for p in m.parameters()], before))
-
-
-def _snapshot(modules: list[nn.Module]) -> list[torch.Tensor]:
-    return [p.detach().clone() for m in modules for p in m.parameters()]
-
-
-def check_critic_loss(fn: Callable) -> None:
-    """Check a learner's `fn(agent, batch) -> loss`, the critic's loss, on a real batch.
-
-    loss = mean over the batch of (Q(s, a) - y)^2 with y = r + discount * (1 - terminated) *
-    Q'(s', mu'(s')) from the target networks (`agent.critic_targets[0]`, `agent.actor_target`),
-    without gradient, and each transition's own discount (`batch.discounts`). The reference is
-    written out here, not taken from `DDPGAgent.critic_loss`. Raises AssertionError saying what is wrong.
-    """
-    agent, batch = _loss_exercise_agent()
-    critic, target_critic, actor, target_actor = agent.critics[0], agent.critic_targets[0], agent.actor_local, agent.actor_target
-    obs, actions, rewards, next_obs, terminated, discounts = batch
-
-    def loss_with(critic_next, actor_next, discount, done=terminated, mean=True, broadcast=False,
-                  terminal_reward=True) -> float:
-        with torch.no_grad():
-            y = rewards + discount * (1 - done) * critic_next(next_obs, actor_next(next_obs)).squeeze(1)
-            if not terminal_reward:
-                y = (1 - done) * (rewards + discount * critic_next(next_obs, actor_next(next_obs)).squeeze(1))
-            q = critic(obs, actions)
-            error = (q - y if broadcast else q.squeeze(1) - y) ** 2  # (B, 1) - (B,) is (B, B)
-            return float(error.mean() if mean else error.sum())
-
-    gamma, n = agent.config.gamma, agent.config.n_step
-    mistakes = [
-        (loss_with(critic, actor, discounts), "y must come from the target networks (agent.critic_targets[0] and"
-                                              " agent.actor_target), which change slowly, not from the networks being trained"),
-        (loss_with(target_critic, actor, discounts), "the next action in y is the target actor's: agent.actor_target(batch.next_obs)"),
-        (loss_with(target_critic, target_actor, discounts, done=torch.zeros_like(terminated)),
-         "a terminal transition must not bootstrap: multiply the next value by (1 - batch.terminated)"),
-        (loss_with(target_critic, target_actor, discounts, done=1 - terminated),
-         "bootstrapping is switched the wrong way: multiply by (1 - batch.terminated)"),
-        (loss_with(target_critic, target_actor, gamma), "use each transition's own discount, batch.discounts (gamma**3"
-                                                        " for a 3-step transition), not gamma"),
-        (loss_with(target_critic, target_actor, gamma**n), "use each transition's own discount, batch.discounts, not"
-                                                           " gamma ** n_step for all"),
-        (loss_with(target_critic, target_actor, discounts, mean=False), "average the squared errors over the batch (mean, not sum)"),
-        (loss_with(target_critic, target_actor, discounts, broadcast=True),
-         "shapes: the critic returns Q(s, a) of shape (B, 1) and y has shape (B,), and (B, 1) - (B,) broadcasts"
-         " to (B, B), every Q against every transition's target. Make both (B,): agent.critics[0](batch.obs,"
-         " batch.actions).squeeze(1)"),
-        (loss_with(target_critic, target_actor, discounts, terminal_reward=False),
-         "the reward of the step that ends the episode still counts: y = r + discount (1 - terminated) Q',"
-         " not (1 - terminated) (r + discount Q')"),
-    ]
-    want = loss_with(target_critic, target_actor, discounts)
-    networks = [critic, target_critic, actor, target_actor]
-
-    def value() -> str | None:
-        before = _snapshot(networks)
-        loss = fn(agent, batch)
-        if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
-            return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}" \
-                   + (f" of shape {tuple(loss.shape)}" if isinstance(loss, torch.Tensor) else "")
-        if _parameters_changed(networks, before):
-            return "computing the loss changed the networks' weights: return the loss, `learn` does the optimiser's step"
-        return _matching(float(loss.detach()), want, mistakes)
-
-    def gradients() -> str | None:
-        for m in networks:
-            m.zero_grad(set_to_none=True)
-        fn(agent, batch).backward()
-        if any(p.grad is not None for m in (target_critic, target_actor) for p in m.parameters()):
-            return ("the loss sends gradients into the target networks: compute y inside `with torch.no_grad():`"
-                    " (or .detach() it), the target is a fixed label")
-        if any(p.grad is None for p in critic.parameters()):
-            return "the loss must train the critic: compute Q(s, a) with agent.critics[0](batch.obs, batch.actions)"
-        for m in networks:
-            m.zero_grad(set_to_none=True)
-        return None
-
-    _exercise("check_critic_loss", [("the loss on a real batch", value), ("where the gradients go", gradients)])
-
-
-def check_actor_loss(fn: Callable) -> None:
-    """Check a learner's `fn(agent, batch) -> loss`, the actor's loss, on a real batch.
-
-    loss = -mean over the batch of Q(s, mu(s)), the critic (`agent.critics[0]`) valuing the actor's
-    (`agent.actor_local`) own actions, plus `agent.config.action_l2` * mean(mu(s)**2): minimising
-    it climbs the deterministic policy gradient, while the penalty keeps the actions off +-1, where
-    tanh passes almost none of dQ/da. Tried on an agent with action_l2 = 0 (plain DDPG) and on one
-    with the default. The reference is written out here. Raises AssertionError saying what is wrong.
-    """
-    def loss_on(agent: DDPGAgent, batch: Batch) -> Callable[[], str | None]:
-        critic, target_critic, actor, target_actor = (agent.critics[0], agent.critic_targets[0], agent.actor_local,
-                                                      agent.actor_target)
-        weight = agent.config.action_l2
-
-        def loss_of(q_net, policy, sign=-1.0, mean=True, penalty=1.0) -> float:
-            with torch.no_grad():
-                actions = policy(batch.obs)
-                q = q_net(batch.obs, actions).squeeze(1)
-                return float(sign * (q.mean() if mean else q.sum()) + penalty * weight * (actions ** 2).mean())
-
-        want = loss_of(critic, actor)
-        with torch.no_grad():
-            with_batch_actions = float(-critic(batch.obs, batch.actions).mean() + weight * (batch.actions ** 2).mean())
-        mistakes = [
-            (loss_of(critic, actor, sign=1.0), "the sign: the actor should maximise Q, so its loss is -Q(s, mu(s))"),
-            (with_batch_actions, "value the actor's own actions, agent.actor_local(batch.obs), not the batch's stored actions"),
-            (loss_of(target_critic, actor), "the actor learns from the critic being trained, agent.critics[0], not its target"),
-            (loss_of(critic, target_actor), "the loss must be of the actor being trained, agent.actor_local, not its target"),
-            (loss_of(critic, actor, mean=False), "average over the batch (mean, not sum)"),
-            (loss_of(critic, actor, penalty=0.0), f"this agent has agent.config.action_l2 = {weight:g}: add the penalty"
-             " action_l2 * (actions ** 2).mean(), which keeps the actions off +-1, where tanh passes almost none of"
-             " the critic's gradient"),
-            (loss_of(critic, actor, penalty=-1.0), "the penalty is added to the loss, + action_l2 * mean(actions**2):"
-             " subtracted, it pushes the actions toward +-1"),
-        ]
-        networks = [critic, target_critic, actor, target_actor]
-
-        def value() -> str | None:
-            critics_before = _snapshot([critic, target_critic])
-            for m in networks:
-                m.zero_grad(set_to_none=True)
-            loss = fn(agent, batch)
-            if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
-                return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}"
-            if _parameters_changed([critic, target_critic], critics_before):
-                return ("the critic's weights changed while computing the actor's loss: an optimiser was stepped"
-                        " on it. Return the loss; `learn` steps the actor's optimiser alone")
-            if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
-                return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
-                        " loss and let `learn` take gradients for the actor's weights only")
-            return _matching(float(loss.detach()), want, mistakes)
-        return value
-
-    plain_agent, batch = _loss_exercise_agent()
-    penalised_agent, _ = _loss_exercise_agent(action_l2=DDPGConfig().action_l2)
-
-    def gradients() -> str | None:
-        loss = fn(plain_agent, batch)
-        grads = torch.autograd.grad(loss, list(plain_agent.actor_local.parameters()), allow_unused=True)
-        if any(g is None for g in grads):
-            return "the loss must depend on the actor's weights: compute actions with agent.actor_local(batch.obs)"
-        return None
-
-    _exercise("check_actor_loss", [("the loss of plain DDPG (action_l2 = 0)", loss_on(plain_agent, batch)),
-                                   ("the loss with the penalty on the actions", loss_on(penalised_agent, batch)),
-                                   ("the actor's gradient", gradients)])
-
-
-def check_learn(fn: Callable) -> None:
-    """Check a learner's `fn(agent, batch) -> {'critic_loss': float, 'actor_loss': float}`, one
-    DDPG update, on a real batch of an agent that has learned before (its optimisers hold state and
-    its weights last update's gradients, as in training).
-
-    In order: the critic steps on `agent.critic_loss(batch)` (its optimiser zeroed, the gradient's
-    norm clipped to `agent.config.grad_clip`), then the actor on `agent.actor_loss(batch)` of the
-    updated critic, stepping the actor's weights alone, then the targets follow
-    (`agent.update_targets()`). The reference is written out here, and the classic mistakes are
-    named by the weights they leave. Raises AssertionError saying what is wrong.
-    """
-    import copy
-
-    def update(agent: DDPGAgent, batch: Batch, *, zero_critic=True, zero_actor=True, clip=True, joint=False,
-               actor_steps_critic=False, actor_first=False, targets_first=False, targets=True) -> None:
-        critic_opt, actor_opt = agent.critic_optimizer, agent.actor_optimizer
-
-        def critic_step():
-            if zero_critic:
-                critic_opt.zero_grad()
-            agent.critic_loss(batch).backward()
-            if clip:
-                nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
-            critic_opt.step()
-
-        def actor_step():
-            if zero_actor:
-                actor_opt.zero_grad()
-            agent.actor_loss(batch).backward()
-            actor_opt.step()
-            if actor_steps_critic:
-                critic_opt.step()
-
-        if targets_first:
-            agent.update_targets()
-        if joint:  # one backward of both losses: the actor's loss pushes the critic too
-            critic_opt.zero_grad(), actor_opt.zero_grad()
-            (agent.critic_loss(batch) + agent.actor_loss(batch)).backward()
-            nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
-            critic_opt.step(), actor_opt.step()
-        else:
-            for step in ((actor_step, critic_step) if actor_first else (critic_step, actor_step)):
-                step()
-        if targets and not targets_first:
-            agent.update_targets()
-
-    agent, batch = _loss_exercise_agent()
-    agent.learn(batch)  # an update before: Adam's state and the weights' .grad as training leaves them
-    networks = lambda a: [a.critics[0], a.actor_local, a.critic_targets[0], a.actor_target]
-
-    def weights(a: DDPGAgent) -> list[torch.Tensor]:
-        return [p.detach().clone() for m in networks(a) for p in m.parameters()]
-
-    def fresh() -> DDPGAgent:  # the agent as it is, to update once; deepcopy drops a Parameter's .grad
-        copied = copy.deepcopy(agent)
-        for mine, theirs in zip([p for m in networks(copied) for p in m.parameters()],
-                                [p for m in networks(agent) for p in m.parameters()]):
-            mine.grad = None if theirs.grad is None else theirs.grad.clone()
-        return copied
-
-    def after(**mistake) -> list[torch.Tensor]:
-        copied = fresh()
-        update(copied, batch, **mistake)
-        return weights(copied)
-
-    def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
-        return all(torch.allclose(x, y, rtol=1e-4, atol=1e-7) for x, y in zip(a, b))
-
-    mistakes = [
-        (dict(zero_critic=False), "the critic's optimiser was not zeroed: the last update's gradients were added to this"
-                                  " one's. Call agent.critic_optimizer.zero_grad() before critic_loss.backward()"),
-        (dict(zero_actor=False), "the actor's optimiser was not zeroed: the last update's gradients were added to this"
-                                 " one's. Call agent.actor_optimizer.zero_grad() before actor_loss.backward()"),
-        (dict(joint=True), "the actor's loss stepped the critic: one backward() of both losses gave the critic the"
-                           " actor's gradient too. Step the critic on its own loss, then the actor on its own"),
-        (dict(actor_steps_critic=True), "the actor's loss stepped the critic: after actor_loss.backward() the critic's"
-                                        " optimiser stepped on the gradient it left in the critic. Step only"
-                                        " agent.actor_optimizer there"),
-        (dict(targets_first=True), "the targets moved before the networks learned: call agent.update_targets() last,"
-                                   " so that they follow the new weights"),
-        (dict(actor_first=True), "the actor stepped before the critic: step the critic first, then the actor on the"
-                                 " gradient of the updated critic, as the DDPG paper does"),
-        (dict(clip=False), "the critic's gradient was not clipped: between backward() and step() call"
-                           " torch.nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)"),
-        (dict(targets=False), "the targets did not move: call agent.update_targets() after the two steps"),
-    ]
-
-    def result() -> str | None:
-        copied = fresh()
-        losses = fn(copied, batch)
-        if not isinstance(losses, dict) or not {"critic_loss", "actor_loss"} <= set(losses):
-            return ("return the two losses as numbers, {'critic_loss': critic_loss.item(), 'actor_loss':"
-                    f" actor_loss.item()}}, got {type(losses).__name__}")
-        if not all(isinstance(losses[k], (int, float)) and math.isfinite(losses[k]) for k in ("critic_loss", "actor_loss")):
-            return "the losses must be finite Python numbers: use .item() on each loss tensor"
-        got = weights(copied)
-        if same(got, after()):
-            return None
-        if same(got, weights(agent)):
-            return "nothing changed: the update must step the critic, the actor and the targets"
-        for mistake, message in mistakes:
-            if same(got, after(**mistake)):
-                return message
-        return ("after your update the weights are not DDPG's: critic step (zero_grad, backward, clip, step), then"
-                " actor step (zero_grad, backward, step), then agent.update_targets()")
-
-    _exercise("check_learn", [("one update on a real batch", result)])
 
 
 # ---------------------------------------------------------------------------
@@ -2670,6 +2157,43 @@ class EnvWorker:
         self.close()
 
 
+def _resume_run(checkpoint: str | os.PathLike | None, agent: DDPGAgent, tracker: ScoreTracker
+                ) -> tuple[list[np.ndarray], dict, list[float], list[float]]:
+    """Load the training run in `checkpoint` into `agent` and `tracker`; return the run so far: its
+    arm scores per episode, its totals (wall and physics seconds, environment steps), and the mean
+    critic loss and Q of each episode."""
+    if checkpoint is None:
+        raise ValueError("resume=True needs the checkpoint to resume from")
+    agent_state, before = _read_training_checkpoint(checkpoint)
+    agent.load_state_dict(agent_state)
+    arm_rows = list(before.pop("arm_scores"))
+    for row in arm_rows:
+        tracker.add(row)
+    return arm_rows, before, list(before.pop("critic_losses")), list(before.pop("mean_q"))
+
+
+def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: int,
+                   checkpoint: str | os.PathLike | None) -> tuple[np.ndarray, float, float]:
+    """One training episode (`number`, from 1): every step the arms act on the agent's noisy
+    actions, and the agent stores the transitions and learns on its schedule. Returns the arms'
+    scores and the episode's mean critic loss and mean Q over its updates (NaN without updates).
+    A NaN or inf loss raises a RuntimeError."""
+    agent.reset()
+    arm_scores, sums, learned = np.zeros(num_arms), np.zeros(2), 0
+    for step in episode(agent.act):
+        losses = agent.step(*step)
+        if losses is not None:
+            if not all(math.isfinite(v) for v in losses.values()):
+                kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
+                raise RuntimeError(f"a loss became {losses} in episode {number}: training diverged (try smaller"
+                                   f" learning rates){kept}")
+            sums += losses["critic_loss"], losses.get("mean_q", math.nan)
+            learned += 1
+        arm_scores += step.rewards
+    critic_loss, mean_q = sums / learned if learned else (math.nan, math.nan)
+    return arm_scores, float(critic_loss), float(mean_q)
+
+
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
           threshold: float = SOLVE_THRESHOLD, window: int = SOLVE_WINDOW, stop_when_solved: bool = True,
           checkpoint: str | os.PathLike | None = None, checkpoint_every: int = 10, resume: bool = False,
@@ -2693,31 +2217,24 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     if (env.num_arms, env.observation_size, env.action_size) != (agent.num_arms, agent.obs_size, agent.action_size):
         raise ValueError(f"the agent is for {agent.num_arms} arms of ({agent.obs_size} obs, {agent.action_size}"
                          f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
-    tracker, arm_rows, before = ScoreTracker(threshold, window), [], {"wall_seconds": 0.0, "physics_seconds": 0.0,
-                                                                       "env_steps": 0}
-    critic_losses, mean_q = [], []  # per episode: the means over its updates
-    if resume:
-        if checkpoint is None:
-            raise ValueError("resume=True needs the checkpoint to resume from")
-        agent_state, before = _read_training_checkpoint(checkpoint)
-        agent.load_state_dict(agent_state)
-        for row in before.pop("arm_scores"):
-            tracker.add(row)
-            arm_rows.append(row)
-        critic_losses, mean_q = list(before.pop("critic_losses")), list(before.pop("mean_q"))
     _check_choice(overlap, "overlap", (False, True))
+    tracker = ScoreTracker(threshold, window)
+    arm_rows, before, critic_losses, mean_q = [], {"wall_seconds": 0.0, "physics_seconds": 0.0, "env_steps": 0}, [], []
+    if resume:
+        arm_rows, before, critic_losses, mean_q = _resume_run(checkpoint, agent, tracker)
     worker = EnvWorker(env) if overlap else None
     threads = torch.get_num_threads()  # restored at the end
     torch.set_num_threads(learner_threads(overlap))
     physics = worker or env  # whichever steps the arms keeps the time spent in env.step
     episode = worker.rollout if worker else functools.partial(rollout, env)
-    start, physics_start, env_steps = time.perf_counter(), physics.step_seconds, before["env_steps"]
+    start, physics_start, steps_start = time.perf_counter(), physics.step_seconds, agent.steps
 
     def history(interrupted: bool = False) -> TrainingHistory:
         return TrainingHistory(np.array(arm_rows).reshape(len(arm_rows), env.num_arms),
                                np.array(tracker.episode_scores), np.array(tracker.window_means), tracker.solved_at,
-                               before["wall_seconds"] + time.perf_counter() - start, env_steps, agent.updates,
-                               interrupted, before["physics_seconds"] + physics.step_seconds - physics_start,
+                               before["wall_seconds"] + time.perf_counter() - start,
+                               before["env_steps"] + agent.steps - steps_start, agent.updates, interrupted,
+                               before["physics_seconds"] + physics.step_seconds - physics_start,
                                tracker.window, _peak_memory_mib(), np.array(critic_losses), np.array(mean_q))
 
     def save() -> None:
@@ -2727,21 +2244,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     bar = tqdm(total=max_episodes, initial=tracker.episodes, disable=not progress, unit="episode")
     try:
         while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
-            agent.reset()
-            arm_scores, sums, learned = np.zeros(env.num_arms), np.zeros(2), 0
-            for step in episode(agent.act):
-                losses = agent.step(*step)
-                if losses is not None:
-                    if not all(math.isfinite(v) for v in losses.values()):
-                        kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
-                        raise RuntimeError(f"a loss became {losses} in episode {tracker.episodes + 1}: training"
-                                           f" diverged (try smaller learning rates){kept}")
-                    sums += losses["critic_loss"], losses.get("mean_q", math.nan)
-                    learned += 1
-                arm_scores += step.rewards
-                env_steps += 1
-            critic_losses.append(sums[0] / learned if learned else math.nan)
-            mean_q.append(sums[1] / learned if learned else math.nan)
+            arm_scores, critic_loss, q = _train_episode(episode, agent, env.num_arms, tracker.episodes + 1, checkpoint)
+            critic_losses.append(critic_loss)
+            mean_q.append(q)
             arm_rows.append(arm_scores)
             score = tracker.add(arm_scores)
             bar.update(1)
@@ -2778,6 +2283,666 @@ def _end_worker(worker: EnvWorker | None, env: ReacherEnv) -> None:
         worker.close()
         if worker.np_random is not None:
             env.np_random = worker.np_random
+
+
+# -- a training run's checkpoint: the agent's, with the run's scores and totals --------------------
+
+
+def _write_training_checkpoint(path: str | os.PathLike, agent: DDPGAgent, history: TrainingHistory) -> None:
+    """The agent's checkpoint (so that `DDPGAgent.load` reads it) plus a "training" entry."""
+    _atomic_torch_save({**agent.state_dict(), "training": {
+        "arm_scores": torch.as_tensor(history.arm_scores), "wall_seconds": history.wall_seconds,
+        "physics_seconds": history.physics_seconds, "env_steps": history.env_steps,
+        "critic_losses": torch.as_tensor(history.critic_losses), "mean_q": torch.as_tensor(history.mean_q)}}, path)
+
+
+def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
+    """(the agent's state, the run's totals with its arm scores as an array) of a training checkpoint."""
+    state = _load_checkpoint(path)
+    if "training" not in state:
+        raise ValueError(f"{path} holds an agent, not a training run: nothing to resume")
+    run = dict(state["training"])
+    run["arm_scores"] = run["arm_scores"].numpy()
+    for name in ("critic_losses", "mean_q"):  # a checkpoint without them: unknown
+        run[name] = run[name].numpy() if name in run else np.full(len(run["arm_scores"]), np.nan)
+    return state, run
+
+
+def _peak_memory_mib() -> float | None:
+    """This process's peak resident memory so far plus that of the largest child process it has
+    waited for (the overlapped loop's worker, once it has ended), in MiB; None where the OS does
+    not say."""
+    try:
+        import resource
+    except ImportError:  # Windows
+        return None
+    peak = sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)  # KiB on Linux, bytes on macOS
+
+
+# ---------------------------------------------------------------------------
+# 8. Checking your answers: the exercises' checkers
+# ---------------------------------------------------------------------------
+#
+# Each notebook's exercise ends with a call to one of these: it runs your code on cases whose
+# answer is known, and says what is wrong in the words of the lesson (the common mistakes have
+# their own messages). `_exercise` runs the checks and raises one AssertionError naming the first
+# that fails.
+
+
+def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
+    """Run an exercise's checks in order; each returns None when right, else what is wrong.
+
+    Raises AssertionError on the first wrong answer, saying in words what is wrong; prints one
+    line when everything is right. A blank left by `python reacher_lib.py exercises` (its
+    `raise NotImplementedError`) is "not written yet", not a traceback from inside the check.
+    """
+    for what, check in checks:
+        try:
+            problem = check()
+        except AssertionError:
+            raise
+        except NotImplementedError as exc:
+            raise AssertionError(f"{name}: not written yet: {exc or 'replace raise NotImplementedError by your code'}"
+                                 ) from None
+        except Exception as exc:  # the learner's code crashed: say where, in their words
+            problem = f"it raised {type(exc).__name__}: {exc}"
+        if problem:
+            raise AssertionError(f"{name}: {what}: {problem}")
+    print(f"{name}: all {len(checks)} checks passed" if len(checks) > 1 else f"{name}: the check passed")
+
+
+def check_replay_buffer(buffer_class: type) -> None:
+    """Check a learner's ring buffer class against `ReplayBuffer`'s behaviour.
+
+    `buffer_class(capacity, obs_size, action_size, seed)` must offer `add(obs, actions, rewards,
+    next_obs, terminated, discounts)` for a batch of arms, `sample(batch_size)` returning a Batch of float32
+    tensors, and `len()`. Raises AssertionError saying what is wrong.
+    """
+    def filled(capacity: int, count: int, seed: int = 0):
+        buffer = buffer_class(capacity, 3, 2, seed)
+        for start in range(1, count + 1, 20):  # transition k holds k in every field, from 1: an empty row reads 0
+            ids = np.arange(start, start + 20, dtype=np.float32)
+            buffer.add(np.repeat(ids[:, None], 3, 1), np.repeat(ids[:, None], 2, 1), ids,
+                       np.repeat(ids[:, None], 3, 1) + 0.5, np.zeros(20), np.full(20, 0.99))
+        return buffer
+
+    def counts() -> str | None:
+        buffer = filled(100, 40)
+        if len(buffer) != 40:
+            return f"after adding 2 x 20 arms to an empty buffer, len() is {len(buffer)}, expected 40"
+        return None
+
+    def wraps() -> str | None:
+        buffer = filled(50, 80)
+        if len(buffer) != 50:
+            return f"after 80 transitions into a buffer of capacity 50, len() is {len(buffer)}, expected 50"
+        seen = set()
+        for _ in range(20):
+            seen.update(np.asarray(buffer.sample(50).rewards).astype(int).tolist())
+        if min(seen) < 31:
+            return (f"transition {min(seen)} was sampled, but only the newest 50 (31 to 80) should be left:"
+                    " a full buffer must overwrite its oldest entries")
+        if len(seen) < 40:
+            return f"sampling 1000 times from 50 stored transitions found only {len(seen)} different ones"
+        return None
+
+    def filling() -> str | None:
+        buffer = filled(100, 40)
+        rewards = np.concatenate([np.asarray(buffer.sample(40).rewards) for _ in range(50)])
+        if (rewards == 0).any():
+            return ("a buffer holding 40 of its 100 rows sampled an empty row: while it fills, draw rows"
+                    " only from the len() rows that hold transitions, not from the whole capacity")
+        if len(set(rewards.astype(int).tolist())) < 35:
+            return "sampling 2000 times from 40 stored transitions missed some: draw uniformly from all of them"
+        return None
+
+    def batch_shape() -> str | None:
+        batch = filled(100, 100).sample(32)
+        for name, shape in (("obs", (32, 3)), ("actions", (32, 2)), ("rewards", (32,)),
+                            ("next_obs", (32, 3)), ("terminated", (32,)), ("discounts", (32,))):
+            value = getattr(batch, name, None)
+            if not isinstance(value, torch.Tensor):
+                return f"sample(32).{name} should be a torch tensor, got {type(value).__name__}"
+            if tuple(value.shape) != shape or value.dtype != torch.float32:
+                return f"sample(32).{name} should be float32 of shape {shape}, got {value.dtype} {tuple(value.shape)}"
+        if not torch.equal(batch.obs[:, 0], batch.rewards) or not torch.equal(batch.next_obs[:, 0], batch.rewards + 0.5):
+            return "the fields of one sampled row come from different transitions: use one index for all"
+        return None
+
+    def too_many() -> str | None:
+        try:
+            filled(100, 20).sample(21)
+        except ValueError:
+            return None
+        return "sample(21) from a buffer holding 20 should raise ValueError"
+
+    def seeded() -> str | None:
+        a, b = filled(100, 100, seed=7).sample(16), filled(100, 100, seed=7).sample(16)
+        if not torch.equal(a.rewards, b.rewards):
+            return "two buffers with the same seed sampled differently: draw from np.random.default_rng(seed)"
+        return None
+
+    _exercise("check_replay_buffer", [("counting", counts), ("sampling while it fills", filling),
+                                      ("wrapping around", wraps), ("the sampled batch", batch_shape),
+                                      ("sampling too many", too_many), ("seeding", seeded)])
+
+
+def check_ou_step(ou_step: Callable) -> None:
+    """Check a learner's `ou_step(state, mu, theta, sigma, rng) -> new_state`, one OU step.
+
+    new_state = state + theta * (mu - state) + sigma * standard normal noise of state's shape,
+    drawn from `rng`. Raises AssertionError saying what is wrong.
+    """
+    def pull() -> str | None:
+        state = np.array([[1.0, -2.0], [0.5, 0.0]])
+        got = np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.0, np.random.default_rng(0)))
+        want = state + 0.15 * (0.0 - state)
+        if got.shape != state.shape:
+            return f"the new state has shape {got.shape}, expected the state's shape {state.shape}"
+        if not np.allclose(got, want):
+            return (f"with sigma = 0 (no noise) the step from {state.tolist()} should be {want.tolist()}, got"
+                    f" {np.round(got, 3).tolist()}: the pull is theta * (mu - state), the noise is scaled by sigma")
+        return None
+
+    def toward_mu() -> str | None:
+        got = float(np.asarray(ou_step(np.array([0.0]), 2.0, 0.5, 0.0, np.random.default_rng(0)))[0])
+        return None if np.isclose(got, 1.0) else f"from 0 toward mu = 2 with theta 0.5 the state should be 1, got {got}"
+
+    def statistics() -> str | None:
+        rng = np.random.default_rng(1)
+        state = np.zeros((20, 4))
+        samples = []
+        for _ in range(3000):
+            state = np.asarray(ou_step(state, 0.0, 0.15, 0.2, rng), dtype=float)
+            samples.append(state.copy())
+        samples = np.array(samples[300:])
+        if abs(samples.mean()) > 0.05:
+            return (f"the noise drifts: its long-run mean is {samples.mean():.2f}, not 0. Uniform draws in [0, 1)"
+                    " (the course code's bug) do this; use rng.standard_normal")
+        spread, want = samples.std(), 0.2 / math.sqrt(1 - 0.85**2)
+        if not 0.85 * want < spread < 1.15 * want:
+            return f"the long-run spread is {spread:.3f}, expected about {want:.3f}: are the draws standard normal?"
+        corr = np.corrcoef(samples.reshape(len(samples), -1).T)[~np.eye(80, dtype=bool)]
+        if np.abs(corr).max() > 0.3:
+            return "different arms or actions move together: draw an independent number for every entry"
+        return None
+
+    def fresh() -> str | None:
+        rng, state = np.random.default_rng(3), np.zeros((20, 4))
+        first, second = (np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.2, rng)) for _ in range(2))
+        if np.array_equal(first, second):
+            return ("two calls with one generator gave the same noise: draw new numbers from `rng` on every call"
+                    " (a generator made inside the step repeats the same numbers)")
+        return None
+
+    def from_rng() -> str | None:
+        state = np.linspace(-1, 1, 80).reshape(20, 4)
+        got = [np.asarray(ou_step(state.copy(), 0.0, 0.15, 0.2, np.random.default_rng(5))) for _ in range(2)]
+        if not np.array_equal(got[0], got[1]):
+            return ("two calls with generators of the same seed gave different noise: draw from the `rng`"
+                    " you are given (np.random's global functions ignore it)")
+        want = state + 0.15 * (0.0 - state) + 0.2 * np.random.default_rng(5).standard_normal(state.shape)
+        if not np.allclose(got[0], want):
+            return ("the noise does not come from the `rng` you are given: draw it as"
+                    " rng.standard_normal(state.shape), once per entry")
+        return None
+
+    _exercise("check_ou_step", [("the pull toward mu", pull), ("a mu other than 0", toward_mu),
+                                ("fresh noise every step", fresh), ("the noise", statistics),
+                                ("drawing from rng", from_rng)])
+
+
+def check_td_target(fn: Callable) -> None:
+    """Check a learner's n-step TD target `fn(rewards, terminated, next_q, gamma) -> y`.
+
+    rewards and terminated are (B, n) tensors: the n rewards of each transition's window and
+    whether each of its steps ended the episode; next_q (B,) is the target networks' value of the
+    state n steps on. y (B,) = sum over k of gamma^k r_k, counting rewards up to and including the
+    first terminal step, plus gamma^n next_q if no step of the window was terminal. With n = 1 it
+    is the one-step target r + gamma (1 - terminated) next_q. The checker writes the formula out
+    itself, so that an edit of the library cannot change what a learner is graded against.
+    Raises AssertionError saying what is wrong.
+    """
+    def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None,
+               terminal_reward=True):
+        alive, y = torch.ones(len(q)), torch.zeros(len(q))
+        for k in range(r.shape[1]):
+            still = alive * (1.0 - done[:, k])
+            y = y + ((alive if terminal_reward else still) if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
+            alive = still
+        return y + (alive if stop_bootstrap else 1.0) * (gamma ** r.shape[1] if bootstrap is None else bootstrap) * q
+
+    mistakes = [
+        (dict(stop_bootstrap=False), "a window that reaches a terminal state must not bootstrap: multiply"
+                                     " gamma^n next_q by 1 only if no step of it was terminal"),
+        (dict(stop_rewards=False), "rewards after an episode's terminal step belong to the next episode:"
+                                   " stop adding rewards after the first terminal step"),
+        (dict(discount_rewards=False), "reward k of the window is worth gamma^k r_k: discount each reward"),
+        (dict(terminal_reward=False), "the reward of the step that ends the episode still counts: add r_k, then stop"
+                                      " (with n = 1, y = r + gamma (1 - terminated) next_q, not (1 - terminated)"
+                                      " (r + gamma next_q))"),
+        ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
+    ]
+
+    def case(r: list, done: list, gamma: float, meaning: str) -> Callable[[], str | None]:
+        def check() -> str | None:
+            rewards, terminated = torch.tensor(r), torch.tensor(done)
+            q = torch.tensor([10.0, -4.0, 3.0, 1.0])
+            got = torch.as_tensor(fn(rewards.clone(), terminated.clone(), q.clone(), gamma), dtype=torch.float32)
+            if tuple(got.shape) != (4,):
+                return f"{meaning}: y should have shape (4,), one target per transition, got {tuple(got.shape)}"
+            want = target(rewards, terminated, q, gamma)
+            if torch.allclose(got, want):
+                return None
+            for change, message in mistakes:
+                change = dict(bootstrap=gamma) if change == "gamma" else change
+                if torch.allclose(got, target(rewards, terminated, q, gamma, **change)):
+                    return f"{meaning}: {message}"
+            return f"{meaning}: expected {want.tolist()}, got {got.tolist()}"
+        return check
+
+    one_step = [[1.0], [0.5], [0.0], [2.0]]
+    window = [[1.0, 0.5, 2.0], [0.0, 1.0, 1.0], [0.5, 0.5, 0.5], [2.0, 0.0, 1.0]]
+    _exercise("check_td_target", [
+        ("one step, nothing terminated", case(one_step, [[0.0]] * 4, 0.9, "n = 1, no terminal state")),
+        ("one step, terminal states", case(one_step, [[1.0], [0.0], [1.0], [0.0]], 0.9, "n = 1, transitions 0 and 2 terminal")),
+        ("three steps, nothing terminated", case(window, [[0.0] * 3] * 4, 0.9, "n = 3, no terminal state")),
+        ("three steps, terminal states", case(window, [[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 0]], 0.5,
+                                              "n = 3, gamma 0.5, terminal states inside the windows")),
+    ])
+
+
+def check_soft_update(fn: Callable) -> None:
+    """Check a learner's `fn(local, target, tau)` against `soft_update`.
+
+    It must move every target parameter to tau * local + (1 - tau) * target, in place, without
+    touching the local network and without recording gradients. Raises AssertionError saying what
+    is wrong.
+    """
+    def nets() -> tuple[nn.Module, nn.Module]:
+        return Actor(5, 2, hidden=(4,), seed=0), Actor(5, 2, hidden=(4,), seed=1)
+
+    def formula(tau: float) -> Callable[[], str | None]:
+        def check() -> str | None:
+            local, target = nets()
+            before = [p.detach().clone() for p in target.parameters()]
+            local_before = [p.detach().clone() for p in local.parameters()]
+            try:
+                fn(local, target, tau)
+            except RuntimeError as exc:
+                if "in-place" in str(exc):
+                    return "an in-place change of a parameter needs `with torch.no_grad():` around it"
+                raise
+            if any(not torch.equal(p, b) for p, b in zip(local.parameters(), local_before)):
+                return "the local network changed: only the target should move (are local and target swapped?)"
+            for p, b, l in zip(target.parameters(), before, local.parameters()):
+                want = tau * l + (1 - tau) * b
+                if torch.allclose(p, (1 - tau) * l + tau * b) and not torch.allclose(p, want):
+                    return f"with tau = {tau} the target moved {1 - tau:g} of the way: tau weighs the local network"
+                if not torch.allclose(p, want):
+                    return f"with tau = {tau} a target parameter should be tau * local + (1 - tau) * target"
+            return None
+        return check
+
+    def in_place() -> str | None:
+        local, target = nets()
+        params = list(target.parameters())
+        fn(local, target, 0.5)
+        if any(a is not b for a, b in zip(params, target.parameters())):
+            return "the target's parameters were replaced by new tensors: update them in place (p.copy_ or p.lerp_)"
+        if any(p.grad_fn is not None or not p.requires_grad for p in target.parameters()):
+            return "the target's parameters now carry autograd history: do the update inside torch.no_grad()"
+        return None
+
+    _exercise("check_soft_update", [("tau = 0.1", formula(0.1)), ("tau = 1 (a copy)", formula(1.0)),
+                                    ("tau = 0 (no change)", formula(0.0)), ("in place, no gradients", in_place)])
+
+
+def _loss_exercise_agent(action_l2: float = 0.0) -> tuple[DDPGAgent, Batch]:
+    """A small agent whose target networks differ from its networks, and a batch of 64 transitions
+    with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
+    config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0,
+                        action_l2=action_l2)
+    agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
+                      obs_scale=OBSERVATION_SCALE)
+    other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,
+                      obs_scale=OBSERVATION_SCALE)
+    hard_update(other.actor_local, agent.actor_target)  # targets that visibly differ from the networks
+    hard_update(other.critics[0], agent.critic_targets[0])
+    with torch.no_grad():  # and outputs of a trained network's size: a new one's last layer keeps them near 0
+        for network in (agent.actor_local, agent.actor_target, agent.critics[0], agent.critic_targets[0]):
+            network.out.weight.mul_(200.0)
+            network.out.bias.mul_(200.0)
+    rng = np.random.default_rng(0)
+    size = (64, ReacherEnv.observation_size)
+    batch = Batch(torch.as_tensor(rng.normal(size=size) * OBSERVATION_SCALE, dtype=torch.float32),
+                  torch.as_tensor(rng.uniform(-1, 1, (64, ReacherEnv.action_size)), dtype=torch.float32),
+                  torch.as_tensor(rng.choice([0.0, 0.04, 0.1], 64), dtype=torch.float32),
+                  torch.as_tensor(rng.normal(size=size) * OBSERVATION_SCALE, dtype=torch.float32),
+                  torch.as_tensor(rng.random(64) < 0.25, dtype=torch.float32),
+                  torch.as_tensor(np.where(rng.random(64) < 0.5, config.gamma**3, config.gamma), dtype=torch.float32))
+    return agent, batch
+
+
+def _matching(got: float, want: float, mistakes: list[tuple[float, str]]) -> str | None:
+    """None if `got` is `want`; else the message of the first mistake whose value it is."""
+    if math.isclose(got, want, rel_tol=1e-4, abs_tol=1e-9):
+        return None
+    for wrong, message in mistakes:
+        if math.isclose(got, wrong, rel_tol=1e-4, abs_tol=1e-9):
+            return message
+    return f"expected {want:.6g} on the checker's batch, got {got:.6g}"
+
+
+def _parameters_changed(modules: list[nn.Module], before: list[torch.Tensor]) -> bool:
+    return any(not torch.equal(p, b) for p, b in zip([p for m in modules for p in m.parameters()], before))
+
+
+def _snapshot(modules: list[nn.Module]) -> list[torch.Tensor]:
+    return [p.detach().clone() for m in modules for p in m.parameters()]
+
+
+def check_critic_loss(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch) -> loss`, the critic's loss, on a real batch.
+
+    loss = mean over the batch of (Q(s, a) - y)^2 with y = r + discount * (1 - terminated) *
+    Q'(s', mu'(s')) from the target networks (`agent.critic_targets[0]`, `agent.actor_target`),
+    without gradient, and each transition's own discount (`batch.discounts`). The reference is
+    written out here, not taken from `DDPGAgent.critic_loss`. Raises AssertionError saying what is wrong.
+    """
+    agent, batch = _loss_exercise_agent()
+    critic, target_critic, actor, target_actor = agent.critics[0], agent.critic_targets[0], agent.actor_local, agent.actor_target
+    obs, actions, rewards, next_obs, terminated, discounts = batch
+
+    def loss_with(critic_next, actor_next, discount, done=terminated, mean=True, broadcast=False,
+                  terminal_reward=True) -> float:
+        with torch.no_grad():
+            y = rewards + discount * (1 - done) * critic_next(next_obs, actor_next(next_obs)).squeeze(1)
+            if not terminal_reward:
+                y = (1 - done) * (rewards + discount * critic_next(next_obs, actor_next(next_obs)).squeeze(1))
+            q = critic(obs, actions)
+            error = (q - y if broadcast else q.squeeze(1) - y) ** 2  # (B, 1) - (B,) is (B, B)
+            return float(error.mean() if mean else error.sum())
+
+    gamma, n = agent.config.gamma, agent.config.n_step
+    mistakes = [
+        (loss_with(critic, actor, discounts), "y must come from the target networks (agent.critic_targets[0] and"
+                                              " agent.actor_target), which change slowly, not from the networks being trained"),
+        (loss_with(target_critic, actor, discounts), "the next action in y is the target actor's: agent.actor_target(batch.next_obs)"),
+        (loss_with(target_critic, target_actor, discounts, done=torch.zeros_like(terminated)),
+         "a terminal transition must not bootstrap: multiply the next value by (1 - batch.terminated)"),
+        (loss_with(target_critic, target_actor, discounts, done=1 - terminated),
+         "bootstrapping is switched the wrong way: multiply by (1 - batch.terminated)"),
+        (loss_with(target_critic, target_actor, gamma), "use each transition's own discount, batch.discounts (gamma**3"
+                                                        " for a 3-step transition), not gamma"),
+        (loss_with(target_critic, target_actor, gamma**n), "use each transition's own discount, batch.discounts, not"
+                                                           " gamma ** n_step for all"),
+        (loss_with(target_critic, target_actor, discounts, mean=False), "average the squared errors over the batch (mean, not sum)"),
+        (loss_with(target_critic, target_actor, discounts, broadcast=True),
+         "shapes: the critic returns Q(s, a) of shape (B, 1) and y has shape (B,), and (B, 1) - (B,) broadcasts"
+         " to (B, B), every Q against every transition's target. Make both (B,): agent.critics[0](batch.obs,"
+         " batch.actions).squeeze(1)"),
+        (loss_with(target_critic, target_actor, discounts, terminal_reward=False),
+         "the reward of the step that ends the episode still counts: y = r + discount (1 - terminated) Q',"
+         " not (1 - terminated) (r + discount Q')"),
+    ]
+    want = loss_with(target_critic, target_actor, discounts)
+    networks = [critic, target_critic, actor, target_actor]
+
+    def value() -> str | None:
+        before = _snapshot(networks)
+        loss = fn(agent, batch)
+        if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+            return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}" \
+                   + (f" of shape {tuple(loss.shape)}" if isinstance(loss, torch.Tensor) else "")
+        if _parameters_changed(networks, before):
+            return "computing the loss changed the networks' weights: return the loss, `learn` does the optimiser's step"
+        return _matching(float(loss.detach()), want, mistakes)
+
+    def gradients() -> str | None:
+        for m in networks:
+            m.zero_grad(set_to_none=True)
+        fn(agent, batch).backward()
+        if any(p.grad is not None for m in (target_critic, target_actor) for p in m.parameters()):
+            return ("the loss sends gradients into the target networks: compute y inside `with torch.no_grad():`"
+                    " (or .detach() it), the target is a fixed label")
+        if any(p.grad is None for p in critic.parameters()):
+            return "the loss must train the critic: compute Q(s, a) with agent.critics[0](batch.obs, batch.actions)"
+        for m in networks:
+            m.zero_grad(set_to_none=True)
+        return None
+
+    _exercise("check_critic_loss", [("the loss on a real batch", value), ("where the gradients go", gradients)])
+
+
+def check_actor_loss(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch) -> loss`, the actor's loss, on a real batch.
+
+    loss = -mean over the batch of Q(s, mu(s)), the critic (`agent.critics[0]`) valuing the actor's
+    (`agent.actor_local`) own actions, plus `agent.config.action_l2` * mean(mu(s)**2): minimising
+    it climbs the deterministic policy gradient, while the penalty keeps the actions off +-1, where
+    tanh passes almost none of dQ/da. Tried on an agent with action_l2 = 0 (plain DDPG) and on one
+    with the default. The reference is written out here. Raises AssertionError saying what is wrong.
+    """
+    def loss_on(agent: DDPGAgent, batch: Batch) -> Callable[[], str | None]:
+        critic, target_critic, actor, target_actor = (agent.critics[0], agent.critic_targets[0], agent.actor_local,
+                                                      agent.actor_target)
+        weight = agent.config.action_l2
+
+        def loss_of(q_net, policy, sign=-1.0, mean=True, penalty=1.0) -> float:
+            with torch.no_grad():
+                actions = policy(batch.obs)
+                q = q_net(batch.obs, actions).squeeze(1)
+                return float(sign * (q.mean() if mean else q.sum()) + penalty * weight * (actions ** 2).mean())
+
+        want = loss_of(critic, actor)
+        with torch.no_grad():
+            with_batch_actions = float(-critic(batch.obs, batch.actions).mean() + weight * (batch.actions ** 2).mean())
+        mistakes = [
+            (loss_of(critic, actor, sign=1.0), "the sign: the actor should maximise Q, so its loss is -Q(s, mu(s))"),
+            (with_batch_actions, "value the actor's own actions, agent.actor_local(batch.obs), not the batch's stored actions"),
+            (loss_of(target_critic, actor), "the actor learns from the critic being trained, agent.critics[0], not its target"),
+            (loss_of(critic, target_actor), "the loss must be of the actor being trained, agent.actor_local, not its target"),
+            (loss_of(critic, actor, mean=False), "average over the batch (mean, not sum)"),
+            (loss_of(critic, actor, penalty=0.0), f"this agent has agent.config.action_l2 = {weight:g}: add the penalty"
+             " action_l2 * (actions ** 2).mean(), which keeps the actions off +-1, where tanh passes almost none of"
+             " the critic's gradient"),
+            (loss_of(critic, actor, penalty=-1.0), "the penalty is added to the loss, + action_l2 * mean(actions**2):"
+             " subtracted, it pushes the actions toward +-1"),
+        ]
+        networks = [critic, target_critic, actor, target_actor]
+
+        def value() -> str | None:
+            critics_before = _snapshot([critic, target_critic])
+            for m in networks:
+                m.zero_grad(set_to_none=True)
+            loss = fn(agent, batch)
+            if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+                return f"return the loss as a scalar tensor (a 0-dimensional torch tensor), got {type(loss).__name__}"
+            if _parameters_changed([critic, target_critic], critics_before):
+                return ("the critic's weights changed while computing the actor's loss: an optimiser was stepped"
+                        " on it. Return the loss; `learn` steps the actor's optimiser alone")
+            if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
+                return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
+                        " loss and let `learn` take gradients for the actor's weights only")
+            return _matching(float(loss.detach()), want, mistakes)
+        return value
+
+    plain_agent, batch = _loss_exercise_agent()
+    penalised_agent, _ = _loss_exercise_agent(action_l2=DDPGConfig().action_l2)
+
+    def gradients() -> str | None:
+        loss = fn(plain_agent, batch)
+        grads = torch.autograd.grad(loss, list(plain_agent.actor_local.parameters()), allow_unused=True)
+        if any(g is None for g in grads):
+            return "the loss must depend on the actor's weights: compute actions with agent.actor_local(batch.obs)"
+        return None
+
+    _exercise("check_actor_loss", [("the loss of plain DDPG (action_l2 = 0)", loss_on(plain_agent, batch)),
+                                   ("the loss with the penalty on the actions", loss_on(penalised_agent, batch)),
+                                   ("the actor's gradient", gradients)])
+
+
+# -- `check_learn`: the DDPG update, and the classic mistakes in it, each by name -----------------
+
+
+def _critic_step(agent: DDPGAgent, batch: Batch, zero: bool = True, clip: bool = True) -> None:
+    if zero:
+        agent.critic_optimizer.zero_grad()
+    agent.critic_loss(batch).backward()
+    if clip:
+        nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
+    agent.critic_optimizer.step()
+
+
+def _actor_step(agent: DDPGAgent, batch: Batch, zero: bool = True, steps_critic: bool = False) -> None:
+    if zero:
+        agent.actor_optimizer.zero_grad()
+    agent.actor_loss(batch).backward()
+    agent.actor_optimizer.step()
+    if steps_critic:
+        agent.critic_optimizer.step()
+
+
+def _ddpg_update(agent: DDPGAgent, batch: Batch) -> None:
+    """The reference: the critic's step, then the actor's on the updated critic, then the targets."""
+    _critic_step(agent, batch)
+    _actor_step(agent, batch)
+    agent.update_targets()
+
+
+def _critic_not_zeroed(agent: DDPGAgent, batch: Batch) -> None:
+    _critic_step(agent, batch, zero=False)
+    _actor_step(agent, batch)
+    agent.update_targets()
+
+
+def _actor_not_zeroed(agent: DDPGAgent, batch: Batch) -> None:
+    _critic_step(agent, batch)
+    _actor_step(agent, batch, zero=False)
+    agent.update_targets()
+
+
+def _both_losses_in_one_backward(agent: DDPGAgent, batch: Batch) -> None:
+    agent.critic_optimizer.zero_grad(), agent.actor_optimizer.zero_grad()
+    (agent.critic_loss(batch) + agent.actor_loss(batch)).backward()
+    nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
+    agent.critic_optimizer.step(), agent.actor_optimizer.step()
+    agent.update_targets()
+
+
+def _actor_step_steps_the_critic(agent: DDPGAgent, batch: Batch) -> None:
+    _critic_step(agent, batch)
+    _actor_step(agent, batch, steps_critic=True)
+    agent.update_targets()
+
+
+def _targets_first(agent: DDPGAgent, batch: Batch) -> None:
+    agent.update_targets()
+    _critic_step(agent, batch)
+    _actor_step(agent, batch)
+
+
+def _actor_first(agent: DDPGAgent, batch: Batch) -> None:
+    _actor_step(agent, batch)
+    _critic_step(agent, batch)
+    agent.update_targets()
+
+
+def _critic_not_clipped(agent: DDPGAgent, batch: Batch) -> None:
+    _critic_step(agent, batch, clip=False)
+    _actor_step(agent, batch)
+    agent.update_targets()
+
+
+def _targets_left_behind(agent: DDPGAgent, batch: Batch) -> None:
+    _critic_step(agent, batch)
+    _actor_step(agent, batch)
+
+
+#: Each mistaken update, and what `check_learn` says when a learner's update leaves its weights.
+_LEARN_MISTAKES = [
+    (_critic_not_zeroed, "the critic's optimiser was not zeroed: the last update's gradients were added to this"
+                         " one's. Call agent.critic_optimizer.zero_grad() before critic_loss.backward()"),
+    (_actor_not_zeroed, "the actor's optimiser was not zeroed: the last update's gradients were added to this"
+                        " one's. Call agent.actor_optimizer.zero_grad() before actor_loss.backward()"),
+    (_both_losses_in_one_backward, "the actor's loss stepped the critic: one backward() of both losses gave the"
+                                   " critic the actor's gradient too. Step the critic on its own loss, then the"
+                                   " actor on its own"),
+    (_actor_step_steps_the_critic, "the actor's loss stepped the critic: after actor_loss.backward() the critic's"
+                                   " optimiser stepped on the gradient it left in the critic. Step only"
+                                   " agent.actor_optimizer there"),
+    (_targets_first, "the targets moved before the networks learned: call agent.update_targets() last, so that"
+                     " they follow the new weights"),
+    (_actor_first, "the actor stepped before the critic: step the critic first, then the actor on the gradient"
+                   " of the updated critic, as the DDPG paper does"),
+    (_critic_not_clipped, "the critic's gradient was not clipped: between backward() and step() call"
+                          " torch.nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)"),
+    (_targets_left_behind, "the targets did not move: call agent.update_targets() after the two steps"),
+]
+
+
+def _learning_networks(agent: DDPGAgent) -> list[nn.Module]:
+    return [agent.critics[0], agent.actor_local, agent.critic_targets[0], agent.actor_target]
+
+
+def _weights(agent: DDPGAgent) -> list[torch.Tensor]:
+    return [p.detach().clone() for m in _learning_networks(agent) for p in m.parameters()]
+
+
+def _copy_with_gradients(agent: DDPGAgent) -> DDPGAgent:
+    """A deep copy of `agent` to update once; deepcopy drops a Parameter's .grad, so they are copied too."""
+    copied = copy.deepcopy(agent)
+    for mine, theirs in zip([p for m in _learning_networks(copied) for p in m.parameters()],
+                            [p for m in _learning_networks(agent) for p in m.parameters()]):
+        mine.grad = None if theirs.grad is None else theirs.grad.clone()
+    return copied
+
+
+def check_learn(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch) -> {'critic_loss': float, 'actor_loss': float}`, one
+    DDPG update, on a real batch of an agent that has learned before (its optimisers hold state and
+    its weights last update's gradients, as in training).
+
+    In order: the critic steps on `agent.critic_loss(batch)` (its optimiser zeroed, the gradient's
+    norm clipped to `agent.config.grad_clip`), then the actor on `agent.actor_loss(batch)` of the
+    updated critic, stepping the actor's weights alone, then the targets follow
+    (`agent.update_targets()`). The reference is `_ddpg_update`, and the classic mistakes
+    (`_LEARN_MISTAKES`) are named by the weights they leave. Raises AssertionError saying what is wrong.
+    """
+    agent, batch = _loss_exercise_agent()
+    agent.learn(batch)  # an update before: Adam's state and the weights' .grad as training leaves them
+
+    def after(update: Callable) -> list[torch.Tensor]:
+        copied = _copy_with_gradients(agent)
+        update(copied, batch)
+        return _weights(copied)
+
+    def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+        return all(torch.allclose(x, y, rtol=1e-4, atol=1e-7) for x, y in zip(a, b))
+
+    def result() -> str | None:
+        copied = _copy_with_gradients(agent)
+        losses = fn(copied, batch)
+        if not isinstance(losses, dict) or not {"critic_loss", "actor_loss"} <= set(losses):
+            return ("return the two losses as numbers, {'critic_loss': critic_loss.item(), 'actor_loss':"
+                    f" actor_loss.item()}}, got {type(losses).__name__}")
+        if not all(isinstance(losses[k], (int, float)) and math.isfinite(losses[k]) for k in ("critic_loss",
+                                                                                            "actor_loss")):
+            return "the losses must be finite Python numbers: use .item() on each loss tensor"
+        got = _weights(copied)
+        if same(got, after(_ddpg_update)):
+            return None
+        if same(got, _weights(agent)):
+            return "nothing changed: the update must step the critic, the actor and the targets"
+        for mistake, message in _LEARN_MISTAKES:
+            if same(got, after(mistake)):
+                return message
+        return ("after your update the weights are not DDPG's: critic step (zero_grad, backward, clip, step), then"
+                " actor step (zero_grad, backward, step), then agent.update_targets()")
+
+    _exercise("check_learn", [("one update on a real batch", result)])
 
 
 def check_capstone(agent: DDPGAgent, scores) -> None:
@@ -2824,43 +2989,8 @@ def check_capstone(agent: DDPGAgent, scores) -> None:
                                  ("it learned", learned)])
 
 
-# -- a training run's checkpoint: the agent's, with the run's scores and totals --------------------
-
-
-def _write_training_checkpoint(path: str | os.PathLike, agent: DDPGAgent, history: TrainingHistory) -> None:
-    """The agent's checkpoint (so that `DDPGAgent.load` reads it) plus a "training" entry."""
-    _atomic_torch_save({**agent.state_dict(), "training": {
-        "arm_scores": torch.as_tensor(history.arm_scores), "wall_seconds": history.wall_seconds,
-        "physics_seconds": history.physics_seconds, "env_steps": history.env_steps,
-        "critic_losses": torch.as_tensor(history.critic_losses), "mean_q": torch.as_tensor(history.mean_q)}}, path)
-
-
-def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
-    """(the agent's state, the run's totals with its arm scores as an array) of a training checkpoint."""
-    state = _load_checkpoint(path)
-    if "training" not in state:
-        raise ValueError(f"{path} holds an agent, not a training run: nothing to resume")
-    run = dict(state["training"])
-    run["arm_scores"] = run["arm_scores"].numpy()
-    for name in ("critic_losses", "mean_q"):  # not kept before December 2026: unknown
-        run[name] = run[name].numpy() if name in run else np.full(len(run["arm_scores"]), np.nan)
-    return state, run
-
-
-def _peak_memory_mib() -> float | None:
-    """This process's peak resident memory so far plus that of the largest child process it has
-    waited for (the overlapped loop's worker, once it has ended), in MiB; None where the OS does
-    not say."""
-    try:
-        import resource
-    except ImportError:  # Windows
-        return None
-    peak = sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
-    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)  # KiB on Linux, bytes on macOS
-
-
 # ---------------------------------------------------------------------------
-# 8. Evaluation, plots and pictures
+# 9. Evaluation, plots and pictures
 # ---------------------------------------------------------------------------
 
 
@@ -2926,7 +3056,8 @@ def save_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: int = 12) -
     plt.close(fig)
 
 
-def plot_networks(config: DDPGConfig | None = None, obs_size: int = 33, action_size: int = 4, ax=None):
+def plot_networks(config: DDPGConfig | None = None, obs_size: int = OBSERVATION_SIZE, action_size: int = ACTION_SIZE,
+                  ax=None):
     """A picture of the actor and the critic of `config` (the default's if None): their layers and
     sizes, where the action enters the critic, and where each loss's gradient flows. Returns the axes."""
     config = config or DDPGConfig()
@@ -2993,7 +3124,7 @@ def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), axes=Non
 
 
 # ---------------------------------------------------------------------------
-# 9. Using it from other code: the course's UnityEnvironment, and Gymnasium
+# 10. Using it from other code: the course's UnityEnvironment, and Gymnasium
 # ---------------------------------------------------------------------------
 
 BRAIN_NAME = "ReacherBrain"
@@ -3152,7 +3283,7 @@ class ReacherVectorEnv(gymnasium.vector.VectorEnv):
     """
 
     metadata = {"autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"],
-                "render_fps": 12.5}
+                "render_fps": STEPS_PER_SECOND}
 
     def __init__(self, num_envs: int = NUM_ARMS, *, render_mode: str | None = None, goal_radius: float = GOAL_RADIUS,
                  goal_speed: float = GOAL_SPEED, max_steps: int = MAX_STEPS) -> None:
@@ -3201,7 +3332,7 @@ class ReacherArmEnv(gymnasium.Env):
     `gymnasium.make_vec("reacher_lib/Reacher-v2", num_envs=20, vectorization_mode="vector_entry_point")`.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 12.5}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": STEPS_PER_SECOND}
 
     def __init__(self, render_mode: str | None = None, *, goal_radius: float = GOAL_RADIUS, goal_speed: float = GOAL_SPEED,
                  max_steps: int = MAX_STEPS) -> None:
@@ -3239,14 +3370,14 @@ def _observation_space(goal_speed: float) -> gymnasium.spaces.Box:
     return gymnasium.spaces.Box(-bound, bound, dtype=np.float32)
 
 
-GYMNASIUM_ID = "reacher_lib/Reacher-v2"  # the version of DYNAMICS_VERSION: v0 the first arm, v1 the cap after the step
+GYMNASIUM_ID = f"reacher_lib/Reacher-v{DYNAMICS_VERSION}"  # Gymnasium's version is the dynamics' version
 if GYMNASIUM_ID not in gymnasium.registry:  # importing twice (a notebook's reload) registers once
     gymnasium.register(GYMNASIUM_ID, entry_point="reacher_lib:ReacherArmEnv",
                        vector_entry_point="reacher_lib:ReacherVectorEnv")
 
 
 # ---------------------------------------------------------------------------
-# 10. Where the time goes: the benchmarks behind `python reacher_lib.py bench`
+# 11. Where the time goes: the benchmarks behind `python reacher_lib.py bench`
 # ---------------------------------------------------------------------------
 
 
@@ -3477,7 +3608,7 @@ def plot_scaling(rows: list[dict], ax=None):
 
 
 # ---------------------------------------------------------------------------
-# 11. Exercises for learners: the notebooks with their solutions taken out
+# 12. Exercises for learners: the notebooks with their solutions taken out
 # ---------------------------------------------------------------------------
 
 #: nbgrader's markers around each solution in the shipped notebooks (a teacher's nbgrader takes them as they are)
@@ -3552,7 +3683,7 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
 
 
 # ---------------------------------------------------------------------------
-# 12. The command line
+# 13. The command line
 # ---------------------------------------------------------------------------
 
 

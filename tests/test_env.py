@@ -525,3 +525,52 @@ def test_a_push_from_rest_accelerates_the_arm_as_its_mass_matrix_predicts():
         _, qd = env.joint_states()
     np.testing.assert_allclose(qd[0, [0, 2]] / 0.08, expected, rtol=0.03)
     np.testing.assert_allclose(qd[0, [1, 3]], 0.0, atol=1e-9)
+
+
+def _physx_step_in_one_block(env, pushes):
+    """`ReacherEnv._physics_step` as one block of arithmetic, the formulas of PhysX's order in one
+    place with the operations in the order the recorded runs were made with."""
+    speeds = env._qd.T
+    before, frames = env._frames_before.jacobian, env._frames.jacobian
+    carried, now = (before * speeds).sum(axis=2), (frames * speeds).sum(axis=2)
+    z = env._frames.long_axes
+    across = np.array([rl.UPPER_INERTIA[0], rl.FOREARM_INERTIA[0]])[:, None, None]
+    along = np.array([rl.UPPER_INERTIA[2], rl.FOREARM_INERTIA[2]])[:, None, None]
+    u = carried[1::2] + rl.PHYSICS_DT * (pushes / across + (1 / along - 1 / across) * (z * pushes).sum(axis=1)[:, None] * z)
+    u *= 1.0 - rl.ANGULAR_DRAG * rl.PHYSICS_DT
+    u *= np.sqrt(np.minimum(1.0, rl.MAX_ANGULAR_SPEED**2 / np.maximum((u * u).sum(axis=1), 1e-300)))[:, None]
+    turn = u - now[1::2]
+    wrenches = np.empty_like(now)
+    wrenches[1::2] = (across * turn + (along - across) * (z * turn).sum(axis=1)[:, None] * z) / rl.PHYSICS_DT
+    wrenches[0::2] = rl.SEGMENT_MASS / rl.PHYSICS_DT * (carried[0::2] - now[0::2])
+    wrenches[0::2, 2] -= rl.SEGMENT_MASS * rl.GRAVITY
+    torques = (frames * wrenches[:, :, None]).sum(axis=(0, 1)).T
+    env._write_torques(torques + env.inverse_dynamics(env._q, env._qd, np.zeros_like(env._q)))
+    rl.pb.stepSimulation(physicsClientId=env._client)
+    env._read_joint_states()
+    env._frames_before, env._frames = env._frames, rl._arm_frames(env._q)
+
+
+def _random_episode(arms, observation, steps=300):
+    """Observations, rewards and joint states (float64: the arm damps a last-bit change, and float32
+    observations can hide it) of `steps` steps of strong random actions, bang-bang ones among them."""
+    rng, out = np.random.default_rng(7), []
+    with rl.ReacherEnv(arms, seed=3, observation=observation, max_steps=steps) as env:
+        out.append(env.reset()[0])
+        for t in range(steps):
+            actions = rng.uniform(-1.3, 1.3, (arms, 4)) if t % 50 < 40 else np.sign(rng.normal(size=(arms, 4)))
+            obs, reward, *_ = env.step(actions)
+            out += [obs, reward, *env.joint_states()]
+    return out
+
+
+@pytest.mark.parametrize("observation", rl.OBSERVATIONS)
+@pytest.mark.parametrize("arms", [1, 20, 30])
+def test_the_named_physx_steps_make_the_arm_of_the_one_block_formulas_to_the_last_bit(monkeypatch, arms, observation):
+    # recorded runs and checkpoints were made with the one-block arithmetic: the named steps must
+    # give the very same floats, not merely close ones
+    named = _random_episode(arms, observation)
+    monkeypatch.setattr(rl.ReacherEnv, "_physics_step", _physx_step_in_one_block)
+    one_block = _random_episode(arms, observation)
+    assert len(named) == len(one_block) == 1201
+    assert all(np.array_equal(a, b) for a, b in zip(named, one_block))

@@ -50,3 +50,16 @@ def test_no_code_reaches_into_another_objects_private_attributes():
                 if not (isinstance(n.value, ast.Name) and n.value.id in own | LIBRARIES):
                     reaching.append((n.lineno, ast.unparse(n)))
     assert reaching == []
+
+
+def test_no_function_or_method_is_longer_than_a_screen_of_80_lines():
+    long = [(n.name, n.end_lineno - n.lineno + 1) for n in ast.walk(TREE)
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80]
+    assert long == []
+
+
+def test_the_exercises_checkers_share_one_section_after_training():
+    checkers = {n.name: section_of(n.lineno) for n in TREE.body if isinstance(n, ast.FunctionDef)
+                and (n.name.startswith("check_") or n.name in ("_exercise", "_loss_exercise_agent"))}
+    training = max(number for line, number in section_starts() if "Training" in SOURCE.splitlines()[line - 1])
+    assert len(checkers) >= 9 and set(checkers.values()) == {training + 1}
