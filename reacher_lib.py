@@ -844,7 +844,7 @@ def _projection_torques(jacobian: np.ndarray, carried: np.ndarray, now: np.ndarr
 
     `carried` is the motion the bodies hold from the last step, `now` the joints' speeds in the
     pose of now (J qd); U is `carried` with the free turns and gravity, so that a body's force is
-    m (v - J qd) / dt + m g, and its torque I (w_free - J qd) / dt.
+    m (v - J qd) / dt + m g (g = (0, 0, -GRAVITY)), and its torque I (w_free - J qd) / dt.
     """
     wrenches = np.empty_like(now)  # force at the centre of mass and torque, each body: Mb (U - J qd) / dt
     wrenches[_TURNS] = _inertia_times(free_turn - now[_TURNS], z) / PHYSICS_DT
@@ -1332,26 +1332,33 @@ class Critic(nn.Module):
 
     As in the DDPG paper the action joins after the first layer: obs / obs_scale -> Linear ->
     (BatchNorm) -> ReLU, then [that, action] -> [Linear -> ReLU] per further hidden size -> Linear.
+    With `layer_norm`, every hidden Linear is followed by a LayerNorm (DroQ's critic): each
+    sample's features are rescaled to mean 0 and spread 1, which keeps a critic that learns many
+    times from few transitions from running away (its weights start at 1 and 0: no random draw).
     """
 
     def __init__(self, obs_size: int, action_size: int, hidden: tuple[int, ...] = HIDDEN_SIZES,
-                 batch_norm: bool = False, obs_scale=None, seed: int | None = None) -> None:
+                 batch_norm: bool = False, obs_scale=None, seed: int | None = None, layer_norm: bool = False) -> None:
         super().__init__()
         hidden, generator = _start_network(self, obs_size, hidden, obs_scale, seed)
         fan_ins = (obs_size, hidden[0] + action_size, *hidden[1:-1])
         self.hidden = nn.ModuleList(_linear(i, o, None, generator) for i, o in zip(fan_ins, hidden))
         self.norm = nn.BatchNorm1d(hidden[0]) if batch_norm else None
+        self.layer_norms = nn.ModuleList(nn.LayerNorm(h) for h in hidden) if layer_norm else None
         self.out = _linear(hidden[-1] + (action_size if len(hidden) == 1 else 0), 1, 3e-3, generator)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         first, *rest = self.hidden
-        x = F.linear(obs / self.obs_scale, first.weight, first.bias)
+        x = self._normed(0, F.linear(obs / self.obs_scale, first.weight, first.bias))
         if self.norm is not None:
             x = self.norm(x)
         x = torch.cat([F.relu(x), actions], dim=1)  # the action joins here
-        for layer in rest:
-            x = F.relu(F.linear(x, layer.weight, layer.bias))
+        for i, layer in enumerate(rest, start=1):
+            x = F.relu(self._normed(i, F.linear(x, layer.weight, layer.bias)))
         return F.linear(x, self.out.weight, self.out.bias)
+
+    def _normed(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        return x if self.layer_norms is None else self.layer_norms[i](x)
 
 
 def td_target(rewards: torch.Tensor, next_q: torch.Tensor, terminated: torch.Tensor, discounts) -> torch.Tensor:
@@ -1443,6 +1450,9 @@ class DDPGConfig:
     """Hidden layer sizes of the critic; the action joins after the first."""
     batch_norm: bool = False
     """Batch normalisation after the first layer of both networks (and every hidden layer of the actor)."""
+    critic_layer_norm: bool = False
+    """Layer normalisation after each of the critic's hidden layers (DroQ's critic), which steadies a
+    critic that takes many updates per transition (the README's one-arm candidates)."""
     noise: str = "ou"
     """Exploration noise: 'ou' (Ornstein-Uhlenbeck), 'gaussian', or 'course' (the course code's
     drifting OU noise, `CourseOUNoise`: only to see what its defect does)."""
@@ -1508,7 +1518,7 @@ class DDPGConfig:
         for field in ("actor_hidden", "critic_hidden"):
             setattr(self, field, _check_layer_sizes(getattr(self, field), f"DDPGConfig.{field}"))
         _check_choice(self.noise, "DDPGConfig.noise", ("ou", "gaussian", "course"))
-        for field in ("twin_critics", "batch_norm", "input_scaling", "truncation_as_terminal"):
+        for field in ("twin_critics", "batch_norm", "critic_layer_norm", "input_scaling", "truncation_as_terminal"):
             _check_choice(getattr(self, field), f"DDPGConfig.{field}", (False, True))
 
     def noise_scale(self, episode: int) -> float:
@@ -1522,12 +1532,16 @@ class DDPGConfig:
         return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2 ** (episode // self.learn_slowdown)))
 
 
-#: The best settings measured for one arm (`DDPGConfig(**ONE_ARM_SETTINGS)`, `train --arms 1 --set ...`):
-#: a warm-up of 20,000 random transitions, as 20 arms' one warm-up episode gives, and the noise's
-#: decay per episode stretched so that sigma falls per transition about as it does with 20 arms.
-#: The runs that measured them (the README's results) learned without the action penalty, so it is
-#: off here.
-ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "action_l2": 0.0}
+#: The best settings measured for one arm, which `train --arms 1` uses: one arm learns per
+#: transition as twenty arms do when it gets what they get per transition. A warm-up of 20,000
+#: random transitions (twenty arms' 1,000 steps), the noise decayed per transition as it is with
+#: twenty arms (0.97 an episode of 20 arms is 0.9985 an episode of one), and an update every 20
+#: steps: one per 20 transitions, never slowing down (at that rate updates cost little). More
+#: updates per transition learn slower from one arm's few transitions; a horizon of 20 steps
+#: (gamma 0.95) instead of 100 learns faster. The README's one-arm section has the measurements.
+ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
+ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None,
+                    "gamma": 0.95}
 
 
 class DDPGAgent:
@@ -1559,7 +1573,8 @@ class DDPGAgent:
                                                for _ in range(2))
         critic_seeds = [seeds["critic"], seeds["second_critic"]][:2 if c.twin_critics else 1]
         self.critics, self.critic_targets = (
-            nn.ModuleList(Critic(obs_size, action_size, c.critic_hidden, seed=s, **nets) for s in critic_seeds)
+            nn.ModuleList(Critic(obs_size, action_size, c.critic_hidden, seed=s, layer_norm=c.critic_layer_norm, **nets)
+                          for s in critic_seeds)
             for _ in range(2))
         networks = [*zip(self.critics, self.critic_targets), (self.actor_local, self.actor_target)]
         for local, target in networks:
@@ -3711,7 +3726,8 @@ def _cmd_train(args: argparse.Namespace) -> None:
     with ReacherEnv(arms, seed=seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=seed)
         try:
-            history = train(env, agent, args.max_episodes, checkpoint=checkpoint, resume=bool(args.resume),
+            budget = args.max_episodes or (ONE_ARM_MAX_EPISODES if arms == 1 else MAX_EPISODES)
+            history = train(env, agent, budget, checkpoint=checkpoint, resume=bool(args.resume),
                             progress=not args.quiet, overlap=not args.no_overlap)
         except ValueError as exc:  # for example a checkpoint of another configuration or arm
             sys.exit(f"reacher_lib.py: train: {exc}")
@@ -3896,12 +3912,13 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
     train_cmd.add_argument("--seed", type=int, help="seeds the networks, the noise, the replay and the goals (default 0)")
-    train_cmd.add_argument("--max-episodes", type=_positive_int, default=MAX_EPISODES,
-                           help=f"stop here if not solved before (default {MAX_EPISODES})")
+    train_cmd.add_argument("--max-episodes", type=_positive_int,
+                           help=f"stop here if not solved before (default {MAX_EPISODES}, one arm {ONE_ARM_MAX_EPISODES})")
+    one_arm = " ".join(f"--set {field}={value}" for field, value in ONE_ARM_SETTINGS.items())
     train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
                            f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
-                           " arm learns far more slowly; the best settings measured for it are --set"
-                           " noise_decay=0.9985 --set warmup_steps=20000 --set action_l2=0 (the README's results)")
+                           f" arm learns with ONE_ARM_SETTINGS, as if given {one_arm} (the README's one-arm"
+                           " results); a --set of yours goes on top")
     train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
                            "scores.png and summary.json (default: runs/train)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -3962,8 +3979,9 @@ def main(argv: list[str] | None = None) -> None:
         if args.resume and (args.set or args.arms or args.seed is not None):
             parser.error("train --resume continues the run with its own DDPGConfig, arms and seed: drop --set, --arms"
                          " and --seed")
+        settings = ONE_ARM_SETTINGS if args.arms == 1 else {}
         try:
-            args.config = DDPGConfig(**dict(args.set))
+            args.config = DDPGConfig(**{**settings, **dict(args.set)})
         except (ValueError, TypeError) as exc:
             parser.error(f"train --set: {exc}")
     args.run(args)

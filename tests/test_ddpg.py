@@ -170,6 +170,25 @@ def test_batch_norm_puts_batchnorm_layers_in_both_networks_and_keeps_their_shape
     assert critic(torch.randn(8, 33), actor(torch.randn(8, 33))).shape == (8, 1)
 
 
+def test_critic_layer_norm_normalises_each_hidden_layer_and_leaves_the_other_weights_as_without_it():
+    plain = rl.Critic(33, 4, hidden=(32, 16), seed=0)
+    normed = rl.Critic(33, 4, hidden=(32, 16), seed=0, layer_norm=True)
+    assert [m.normalized_shape for m in normed.modules() if isinstance(m, torch.nn.LayerNorm)] == [(32,), (16,)]
+    plain_weights = dict(plain.named_parameters())
+    assert all(torch.equal(p, plain_weights[name]) for name, p in normed.named_parameters() if "layer_norms" not in name)
+    features = []
+    normed.layer_norms[1].register_forward_hook(lambda module, inputs, output: features.append(output))
+    obs, actions = 100 * torch.randn(64, 33), torch.rand(64, 4) * 2 - 1
+    assert normed(obs, actions).shape == (64, 1)
+    torch.testing.assert_close(features[0].mean(dim=1), torch.zeros(64), atol=1e-5, rtol=0)  # each sample's features
+    torch.testing.assert_close(features[0].std(dim=1, unbiased=False), torch.ones(64), atol=1e-3, rtol=0)
+    agent = rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(critic_layer_norm=True, twin_critics=True), seed=0)
+    assert all(c.layer_norms is not None for c in [*agent.critics, *agent.critic_targets])
+    assert agent.actor_local.norms is None and rl.DDPGAgent(33, 4, 2, seed=0).critics[0].layer_norms is None
+    with pytest.raises(ValueError, match="critic_layer_norm"):
+        rl.DDPGConfig(critic_layer_norm="yes")
+
+
 # -- soft updates ------------------------------------------------------------------------------
 
 

@@ -1,5 +1,6 @@
 """The trained agent shipped in notebooks/ and the command line around it."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -186,8 +187,10 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
     assert header == "episode,score,window_mean,arm_0,critic_loss,mean_q"
     assert rl.DDPGAgent.from_checkpoint(tmp_path / "agent.pt").num_arms == 1
     assert summary["overlap"] is True
-    one_arm = rl.DDPGConfig(**rl.ONE_ARM_SETTINGS)  # the README's one-arm settings are DDPGConfig fields
-    assert one_arm.warmup_steps == 20_000 and one_arm.noise_decay == 0.9985 and one_arm.action_l2 == 0.0
+    # one arm trains with ONE_ARM_SETTINGS unless told otherwise, and a --set goes on top of them
+    as_json = lambda config: json.loads(json.dumps(dataclasses.asdict(config)))
+    assert summary["config"] == as_json(rl.DDPGConfig(**{**rl.ONE_ARM_SETTINGS, "warmup_steps": 200, "batch_size": 64}))
+    assert summary["config"] != as_json(rl.DDPGConfig(warmup_steps=200, batch_size=64))
     for bad in ("0", "101", "two"):
         done = run_cli("train", "--arms", bad, "--quiet")
         assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad
