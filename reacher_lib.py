@@ -1536,12 +1536,11 @@ class DDPGConfig:
 #: transition as twenty arms do when it gets what they get per transition. A warm-up of 20,000
 #: random transitions (twenty arms' 1,000 steps), the noise decayed per transition as it is with
 #: twenty arms (0.97 an episode of 20 arms is 0.9985 an episode of one), and an update every 20
-#: steps: one per 20 transitions, never slowing down (at that rate updates cost little). More
-#: updates per transition learn slower from one arm's few transitions; a horizon of 20 steps
-#: (gamma 0.95) instead of 100 learns faster. The README's one-arm section has the measurements.
+#: steps: one per 20 transitions, never slowing down (at that rate updates cost little, and a seed
+#: that learns late still gets them). More updates per transition learn slower from one arm's
+#: transitions, and fewer learn slower too. The README's one-arm section has the measurements.
 ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
-ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None,
-                    "gamma": 0.95}
+ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None}
 
 
 class DDPGAgent:

@@ -196,3 +196,22 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
         assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad
     done = run_cli("train", "--resume", str(tmp_path), "--arms", "20")
     assert done.returncode == 2 and "drop --set, --arms and --seed" in done.stderr
+
+
+def test_the_recorded_one_arm_runs_are_train_arms_1_with_one_arm_settings_and_every_seed_solves():
+    # the README's one-arm results are what `train --arms 1` does today: its settings, its budget
+    as_json = json.loads(json.dumps(dataclasses.asdict(rl.DDPGConfig(**rl.ONE_ARM_SETTINGS))))
+    solved, first_30 = [], []
+    for seed in (0, 1, 2):
+        folder = os.path.join(ROOT, "notebooks", "one_arm_runs", f"seed{seed}")
+        with open(os.path.join(folder, "summary.json")) as f:
+            summary = json.load(f)
+        assert summary["num_arms"] == 1 and summary["seed"] == seed and summary["config"] == as_json
+        assert summary["command"].startswith(f"python reacher_lib.py train --arms 1 --seed {seed} ")
+        assert "--set" not in summary["command"] and "--max-episodes" not in summary["command"]
+        with open(os.path.join(folder, "scores.csv")) as f:
+            scores = [float(line.split(",")[1]) for line in f.read().splitlines()[1:]]
+        solved.append(summary["solved_at"])
+        first_30.append(next(i + 1 for i, score in enumerate(scores) if score >= 30))
+        assert len(scores) == summary["solved_at"] <= rl.ONE_ARM_MAX_EPISODES
+    assert sorted(first_30)[1] <= 600 and sorted(solved)[1] <= 700  # the targets, as medians
