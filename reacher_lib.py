@@ -779,13 +779,14 @@ def _action_torques(actions: np.ndarray) -> np.ndarray:
 # -- PhysX's step, in its order (REACHER_REFERENCE.md, "How PhysX steps a body") ----------------
 #
 # A body's motion is a (4, 3, n) array of row blocks, as J's rows: the upper segment's velocity v
-# (of its centre of mass) and turn w, then the forearm's; world axes, one column per arm.
-# `_VELOCITIES` and `_TURNS` pick the v and the w rows of both bodies, (2, 3, n) each.
+# (of its centre of mass) and turn w (its angular velocity), then the forearm's; world axes, one
+# column per arm. `_VELOCITIES` and `_TURNS` pick the v and the w rows of both bodies, (2, 3, n)
+# each. The pushes are the actions' torques on the two bodies, world axes, (2, 3, n).
 
 _VELOCITIES, _TURNS = slice(0, None, 2), slice(1, None, 2)
 
 # The two bodies' inertias about their centres of mass, across and along the segment, (2, 1, 1):
-# in the world I = across 1 + (along - across) z z^T, and I^-1 = 1 / across + (1 / along - 1 / across) z z^T.
+# in the world I = across Id + (along - across) z z^T, I^-1 = Id / across + (1 / along - 1 / across) z z^T.
 _ACROSS = np.array([UPPER_INERTIA[0], FOREARM_INERTIA[0]])[:, None, None]
 _ALONG = np.array([UPPER_INERTIA[2], FOREARM_INERTIA[2]])[:, None, None]
 _ALONG_EXTRA, _ALONG_EXTRA_INVERSE = _ALONG - _ACROSS, 1 / _ALONG - 1 / _ACROSS
@@ -798,14 +799,15 @@ def _physx_joint_torques(before: _ArmFrames, frames: _ArmFrames, qd: np.ndarray,
     (2, 3, n) on the two bodies, joint speeds qd (n, 4), and the poses of the last step (`before`)
     and of now (`frames`).
 
-    PhysX holds each body's own motion, which its last step left compatible with the joints of the
-    pose before: V = J_before qd. Then, in its order: the free bodies' motion (the push through
-    each body's world inertia, gravity, the drag), the speed cap, the projection onto the joints.
-    Two things follow. A segment's inertia along its long axis is 15-30 times smaller than across
+    PhysX holds each body's own motion, which its last physics step left compatible with the
+    joints of the pose before: V = J_before qd. Then, in its order: (1) the push through each
+    body's world inertia and (2) gravity and the drag, the free bodies' motion (`_free_turn`);
+    (3) the speed cap (`_speed_cap`); (4) the projection onto the joints (`_projection_torques`).
+    Two things follow. A segment's inertia along its long axis is 15-23 times smaller than across
     it, so a push with a part along a tilted segment spins it up along its axis; the cap shortens
     the whole turn, swing included, and the joint takes the spin out. And the part of V that the
-    new pose's joints cannot hold (a fast swing's velocity points off its circle a step later) is
-    lost: fast motion is damped, by about (w dt)^2 of its energy a step.
+    new pose's joints cannot hold (a fast swing's velocity points off its circle a physics step
+    later) is lost: fast motion is damped, by about (w dt)^2 of its energy each physics step.
     """
     carried = _body_motion(before.jacobian, qd)
     now = _body_motion(frames.jacobian, qd)
@@ -842,8 +844,8 @@ def _projection_torques(jacobian: np.ndarray, carried: np.ndarray, now: np.ndarr
     and gravity are cancelled), so it supplies M^-1: the torque J^T Mb (U - J qd) / dt lands it
     exactly on qd'.
 
-    `carried` is the motion the bodies hold from the last step, `now` the joints' speeds in the
-    pose of now (J qd); U is `carried` with the free turns and gravity, so that a body's force is
+    `carried` is the motion the bodies hold from the last physics step, `now` the bodies' motion
+    that the joint speeds give in the pose of now (J qd); U is `carried` with the free turns and gravity, so that a body's force is
     m (v - J qd) / dt + m g (g = (0, 0, -GRAVITY)), and its torque I (w_free - J qd) / dt.
     """
     wrenches = np.empty_like(now)  # force at the centre of mass and torque, each body: Mb (U - J qd) / dt
@@ -1532,13 +1534,13 @@ class DDPGConfig:
         return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2 ** (episode // self.learn_slowdown)))
 
 
-#: The best settings measured for one arm, which `train --arms 1` uses: one arm learns per
+#: The best of the settings measured for one arm, which `train --arms 1` uses: one arm learns per
 #: transition as twenty arms do when it gets what they get per transition. A warm-up of 20,000
 #: random transitions (twenty arms' 1,000 steps), the noise decayed per transition as it is with
 #: twenty arms (0.97 an episode of 20 arms is 0.9985 an episode of one), and an update every 20
-#: steps: one per 20 transitions, never slowing down (at that rate updates cost little, and a seed
-#: that learns late still gets them). More updates per transition learn slower from one arm's
-#: transitions, and fewer learn slower too. The README's one-arm section has the measurements.
+#: steps: one per 20 transitions, never slowing down (a seed that learns late still gets them).
+#: More updates per transition learn slower from one arm's transitions, and fewer learn slower
+#: too. The README's one-arm section has the measurements.
 ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None}
 
@@ -2875,7 +2877,7 @@ def _targets_left_behind(agent: DDPGAgent, batch: Batch) -> None:
     _actor_step(agent, batch)
 
 
-#: Each mistaken update, and what `check_learn` says when a learner's update leaves its weights.
+#: Each mistaken update, and what `check_learn` says when a learner's update leaves the same weights.
 _LEARN_MISTAKES = [
     (_critic_not_zeroed, "the critic's optimiser was not zeroed: the last update's gradients were added to this"
                          " one's. Call agent.critic_optimizer.zero_grad() before critic_loss.backward()"),
@@ -2917,7 +2919,7 @@ def _copy_with_gradients(agent: DDPGAgent) -> DDPGAgent:
 def check_learn(fn: Callable) -> None:
     """Check a learner's `fn(agent, batch) -> {'critic_loss': float, 'actor_loss': float}`, one
     DDPG update, on a real batch of an agent that has learned before (its optimisers hold state and
-    its weights last update's gradients, as in training).
+    its weights hold the last update's gradients, as in training).
 
     In order: the critic steps on `agent.critic_loss(batch)` (its optimiser zeroed, the gradient's
     norm clipped to `agent.config.grad_clip`), then the actor on `agent.actor_loss(batch)` of the
