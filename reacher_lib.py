@@ -2821,23 +2821,21 @@ def _actor_step(agent: DDPGAgent, batch: Batch, zero: bool = True, steps_critic:
         agent.critic_optimizer.step()
 
 
-def _ddpg_update(agent: DDPGAgent, batch: Batch) -> None:
-    """The reference: the critic's step, then the actor's on the updated critic, then the targets."""
-    _critic_step(agent, batch)
-    _actor_step(agent, batch)
-    agent.update_targets()
+def _ddpg_update(agent: DDPGAgent, batch: Batch, *, zero_critic: bool = True, clip: bool = True,
+                 zero_actor: bool = True, actor_steps_critic: bool = False, targets: bool = True) -> None:
+    """The reference: the critic's step, then the actor's on the updated critic, then the targets.
+    Each keyword, set the other way, is one classic mistake (`_LEARN_MISTAKES`)."""
+    _critic_step(agent, batch, zero=zero_critic, clip=clip)
+    _actor_step(agent, batch, zero=zero_actor, steps_critic=actor_steps_critic)
+    if targets:
+        agent.update_targets()
 
 
-def _critic_not_zeroed(agent: DDPGAgent, batch: Batch) -> None:
-    _critic_step(agent, batch, zero=False)
-    _actor_step(agent, batch)
-    agent.update_targets()
-
-
-def _actor_not_zeroed(agent: DDPGAgent, batch: Batch) -> None:
-    _critic_step(agent, batch)
-    _actor_step(agent, batch, zero=False)
-    agent.update_targets()
+_critic_not_zeroed = functools.partial(_ddpg_update, zero_critic=False)
+_actor_not_zeroed = functools.partial(_ddpg_update, zero_actor=False)
+_actor_step_steps_the_critic = functools.partial(_ddpg_update, actor_steps_critic=True)
+_critic_not_clipped = functools.partial(_ddpg_update, clip=False)
+_targets_left_behind = functools.partial(_ddpg_update, targets=False)
 
 
 def _both_losses_in_one_backward(agent: DDPGAgent, batch: Batch) -> None:
@@ -2845,12 +2843,6 @@ def _both_losses_in_one_backward(agent: DDPGAgent, batch: Batch) -> None:
     (agent.critic_loss(batch) + agent.actor_loss(batch)).backward()
     nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
     agent.critic_optimizer.step(), agent.actor_optimizer.step()
-    agent.update_targets()
-
-
-def _actor_step_steps_the_critic(agent: DDPGAgent, batch: Batch) -> None:
-    _critic_step(agent, batch)
-    _actor_step(agent, batch, steps_critic=True)
     agent.update_targets()
 
 
@@ -2864,17 +2856,6 @@ def _actor_first(agent: DDPGAgent, batch: Batch) -> None:
     _actor_step(agent, batch)
     _critic_step(agent, batch)
     agent.update_targets()
-
-
-def _critic_not_clipped(agent: DDPGAgent, batch: Batch) -> None:
-    _critic_step(agent, batch, clip=False)
-    _actor_step(agent, batch)
-    agent.update_targets()
-
-
-def _targets_left_behind(agent: DDPGAgent, batch: Batch) -> None:
-    _critic_step(agent, batch)
-    _actor_step(agent, batch)
 
 
 #: Each mistaken update, and what `check_learn` says when a learner's update leaves the same weights.
