@@ -2436,7 +2436,8 @@ def check_replay_buffer(buffer_class: type) -> None:
     def seeded() -> str | None:
         a, b = filled(100, 100, seed=7).sample(16), filled(100, 100, seed=7).sample(16)
         if not torch.equal(a.rewards, b.rewards):
-            return "two buffers with the same seed sampled differently: draw from np.random.default_rng(seed)"
+            return ("two buffers with the same seed sampled differently: draw the rows with self.rng, the generator"
+                    " __init__ made from the seed")
         return None
 
     _exercise("check_replay_buffer", [("counting", counts), ("sampling while it fills", filling),
@@ -2510,15 +2511,17 @@ def check_ou_step(ou_step: Callable) -> None:
 
 
 def check_td_target(fn: Callable) -> None:
-    """Check a learner's n-step TD target `fn(rewards, terminated, next_q, gamma) -> y`.
+    """Check a learner's n-step TD target `fn(rewards, next_q, terminated, gamma) -> y`, in
+    `td_target`'s order.
 
     rewards and terminated are (B, n) tensors: the n rewards of each transition's window and
     whether each of its steps ended the episode; next_q (B,) is the target networks' value of the
-    state n steps on. y (B,) = sum over k of gamma^k r_k, counting rewards up to and including the
-    first terminal step, plus gamma^n next_q if no step of the window was terminal. With n = 1 it
-    is the one-step target r + gamma (1 - terminated) next_q. The checker writes the formula out
-    itself, so that an edit of the library cannot change what a learner is graded against.
-    Raises AssertionError saying what is wrong.
+    state n steps on; gamma a number, or a (B,) tensor of each transition's own discount. y (B,) =
+    sum over k of gamma^k r_k, counting rewards up to and including the first terminal step, plus
+    gamma^n next_q if no step of the window was terminal. With n = 1 it is the one-step target
+    r + gamma (1 - terminated) next_q. The checker writes the formula out itself, so that an edit
+    of the library cannot change what a learner is graded against. Raises AssertionError saying
+    what is wrong.
     """
     def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None,
                terminal_reward=True):
@@ -2541,21 +2544,44 @@ def check_td_target(fn: Callable) -> None:
         ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
     ]
 
-    def case(r: list, done: list, gamma: float, meaning: str) -> Callable[[], str | None]:
+    per_row = ("a (B,) gamma is one discount per row: for column k of the window it multiplies rewards[:, k]"
+               " row by row as gamma ** k; gamma ** torch.arange(n) of a (B,) gamma broadcasts against the"
+               " wrong axis (write gamma[:, None] ** torch.arange(n) for a (B, n) table, or loop over k)")
+
+    def call(*args) -> tuple[object, Exception | None]:
+        """The learner's answer and the error it raised, if any (a blank's NotImplementedError goes on up)."""
+        try:
+            return fn(*(a.clone() if torch.is_tensor(a) else a for a in args)), None
+        except NotImplementedError:
+            raise
+        except Exception as exc:
+            return None, exc
+
+    def right(got, want: torch.Tensor) -> bool:
+        return torch.is_tensor(got) and got.shape == want.shape and torch.allclose(got.float(), want)
+
+    def case(r: list, done: list, gamma: float | torch.Tensor, meaning: str) -> Callable[[], str | None]:
         def check() -> str | None:
             rewards, terminated = torch.tensor(r), torch.tensor(done)
             q = torch.tensor([10.0, -4.0, 3.0, 1.0])
-            got = torch.as_tensor(fn(rewards.clone(), terminated.clone(), q.clone(), gamma), dtype=torch.float32)
+            want, hint = target(rewards, terminated, q, gamma), f". {per_row}" if torch.is_tensor(gamma) else ""
+            got, error = call(rewards, q, terminated, gamma)
+            if not right(got, want) and right(call(rewards, terminated, q, gamma)[0], want):
+                return (f"{meaning}: the arguments come in td_target's order, (rewards, next_q, terminated, gamma):"
+                        " yours reads the second as terminated and the third as next_q")
+            if error is not None:
+                return f"{meaning}: it raised {type(error).__name__}: {error}{hint}"
+            if not torch.is_tensor(got):
+                return f"{meaning}: return y as a torch tensor of shape (4,), got {type(got).__name__}"
             if tuple(got.shape) != (4,):
-                return f"{meaning}: y should have shape (4,), one target per transition, got {tuple(got.shape)}"
-            want = target(rewards, terminated, q, gamma)
-            if torch.allclose(got, want):
+                return f"{meaning}: y should have shape (4,), one target per transition, got {tuple(got.shape)}{hint}"
+            if right(got, want):
                 return None
             for change, message in mistakes:
                 change = dict(bootstrap=gamma) if change == "gamma" else change
-                if torch.allclose(got, target(rewards, terminated, q, gamma, **change)):
+                if right(got, target(rewards, terminated, q, gamma, **change)):
                     return f"{meaning}: {message}"
-            return f"{meaning}: expected {want.tolist()}, got {got.tolist()}"
+            return f"{meaning}: expected {want.numpy().round(4).tolist()}, got {got.detach().numpy().round(4).tolist()}{hint}"
         return check
 
     one_step = [[1.0], [0.5], [0.0], [2.0]]
@@ -2566,6 +2592,12 @@ def check_td_target(fn: Callable) -> None:
         ("three steps, nothing terminated", case(window, [[0.0] * 3] * 4, 0.9, "n = 3, no terminal state")),
         ("three steps, terminal states", case(window, [[0, 1, 0], [0, 0, 1], [1, 0, 0], [0, 0, 0]], 0.5,
                                               "n = 3, gamma 0.5, terminal states inside the windows")),
+        ("one step, each transition's own discount", case(
+            one_step, [[0.0], [1.0], [0.0], [0.0]], torch.tensor([0.97, 0.9, 0.5, 0.99]),
+            "n = 1, gamma a (4,) tensor of each transition's discount, as the capstone passes it")),
+        ("three steps, each transition's own discount", case(
+            window, [[0, 0, 0], [0, 1, 0], [0, 0, 0], [0, 0, 0]], torch.tensor([0.9, 0.5, 0.8, 0.99]),
+            "n = 3, gamma a (4,) tensor")),
     ])
 
 
@@ -2766,6 +2798,9 @@ def check_actor_loss(fn: Callable) -> None:
              " the critic's gradient"),
             (loss_of(critic, actor, penalty=-1.0), "the penalty is added to the loss, + action_l2 * mean(actions**2):"
              " subtracted, it pushes the actions toward +-1"),
+            (loss_of(critic, actor, penalty=float(batch.actions.shape[1])),
+             "the penalty is the mean of actions**2 over the batch and the 4 entries, (actions ** 2).mean():"
+             " summed over each action's entries it is 4 times too strong"),
         ]
         networks = [critic, target_critic, actor, target_actor]
 
@@ -2897,6 +2932,20 @@ def _copy_with_gradients(agent: DDPGAgent) -> DDPGAgent:
     return copied
 
 
+def _same_weights(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return all(torch.allclose(x, y, rtol=1e-4, atol=1e-7) for x, y in zip(a, b))
+
+
+def _differing_networks(agent: DDPGAgent, got: list[torch.Tensor], want: list[torch.Tensor]) -> str:
+    """Which of the four networks' weights in `got` (as `_weights` lists them) differ from `want`'s,
+    in words: 'the actor and the actor's target are'."""
+    names = ("the critic", "the actor", "the critic's target", "the actor's target")
+    sizes = [len(list(m.parameters())) for m in _learning_networks(agent)]
+    starts = np.cumsum([0, *sizes])
+    differ = [name for name, a, b in zip(names, starts, starts[1:]) if not _same_weights(got[a:b], want[a:b])]
+    return (" and ".join(differ) or "the weights") + (" is" if len(differ) == 1 else " are")
+
+
 def check_learn(fn: Callable) -> None:
     """Check a learner's `fn(agent, batch) -> {'critic_loss': float, 'actor_loss': float}`, one
     DDPG update, on a real batch of an agent that has learned before (its optimisers hold state and
@@ -2916,9 +2965,6 @@ def check_learn(fn: Callable) -> None:
         update(copied, batch)
         return _weights(copied)
 
-    def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
-        return all(torch.allclose(x, y, rtol=1e-4, atol=1e-7) for x, y in zip(a, b))
-
     def result() -> str | None:
         copied = _copy_with_gradients(agent)
         losses = fn(copied, batch)
@@ -2928,30 +2974,31 @@ def check_learn(fn: Callable) -> None:
         if not all(isinstance(losses[k], (int, float)) and math.isfinite(losses[k]) for k in ("critic_loss",
                                                                                             "actor_loss")):
             return "the losses must be finite Python numbers: use .item() on each loss tensor"
-        got = _weights(copied)
-        if same(got, after(_ddpg_update)):
+        got, want = _weights(copied), after(_ddpg_update)
+        if _same_weights(got, want):
             return None
-        if same(got, _weights(agent)):
+        if _same_weights(got, _weights(agent)):
             return "nothing changed: the update must step the critic, the actor and the targets"
         for mistake, message in _LEARN_MISTAKES:
-            if same(got, after(mistake)):
+            if _same_weights(got, after(mistake)):
                 return message
-        return ("after your update the weights are not DDPG's: critic step (zero_grad, backward, clip, step), then"
-                " actor step (zero_grad, backward, step), then agent.update_targets()")
+        return (f"after your update {_differing_networks(copied, got, want)} not DDPG's update: the critic's step"
+                " (zero_grad, backward, clip, step), then the actor's (zero_grad, backward, step), then"
+                " agent.update_targets()")
 
     _exercise("check_learn", [("one update on a real batch", result)])
 
 
-def check_capstone(agent: DDPGAgent, scores) -> None:
+def check_capstone(agent: DDPGAgent, scores, td_target: Callable) -> None:
     """Check the capstone: `agent` trained with your own replay buffer, noise, update (`learn`),
-    critic and actor losses and soft update, and `scores`, its episode scores (mean over arms) in order.
+    critic and actor losses and soft update, `scores`, its episode scores (mean over arms) in order,
+    and `td_target`, your TD target, which your critic's loss must call.
 
     It checks that the pieces are yours, that no transition was stored as terminal (the Reacher
     never ends early: a terminal one is the time limit mistaken for the end of the world), and
     that the agent learned: its last episodes score well above its first and far above random
     actions' 0.1. Raises AssertionError saying what is wrong.
     """
-    scores = [float(v) for v in scores]
 
     def yours() -> str | None:
         for what, mine, library in (("buffer", type(agent.buffer), ReplayBuffer), ("noise", type(agent.noise), OUNoise)):
@@ -2960,6 +3007,29 @@ def check_capstone(agent: DDPGAgent, scores) -> None:
         for method in ("learn", "critic_loss", "actor_loss", "update_targets"):
             if getattr(type(agent), method) is getattr(DDPGAgent, method):
                 return f"{type(agent).__name__}.{method} is still the library's: override it with yours"
+        return None
+
+    def own_td_target() -> str | None:
+        """Count the calls of `td_target` while the agent computes a critic's loss: the name it is
+        bound to in the learner's namespace is rebound to a counting copy for one call."""
+        namespace = type(agent).critic_loss.__globals__
+        names = [name for name, value in namespace.items() if value is td_target]
+        if not callable(td_target) or not names:
+            return "pass your TD target function itself, as in rl.check_capstone(agent, scores, my_td_target)"
+        calls = []
+
+        def counted(*args, **kwargs):
+            calls.append(1)
+            return td_target(*args, **kwargs)
+
+        try:
+            namespace.update(dict.fromkeys(names, counted))
+            agent.critic_loss(agent.buffer.sample(min(8, len(agent.buffer))))
+        finally:
+            namespace.update(dict.fromkeys(names, td_target))
+        if not calls:
+            return (f"{type(agent).__name__}.critic_loss never calls {names[0]}: compute y with your own TD target,"
+                    " as the hint of my_critic_loss shows")
         return None
 
     def never_terminal() -> str | None:
@@ -2972,18 +3042,22 @@ def check_capstone(agent: DDPGAgent, scores) -> None:
         return None
 
     def learned() -> str | None:
-        if not scores:
+        if not len(scores):
             return "no episode scores: the episodes did not run (is run_episode not written yet?)"
+        for episode, score in enumerate(scores, 1):
+            if not isinstance(score, (int, float, np.number)) and np.ndim(score) != 0:
+                return (f"episode {episode}'s score is {type(score).__name__} of shape {np.shape(score)}:"
+                        " run_episode returns one number, the mean over arms of their summed rewards")
         if len(scores) < 6:
             return f"train at least 6 episodes, got {len(scores)}"
-        first, last = np.mean(scores[:2]), np.mean(scores[-2:])
+        first, last = np.mean(np.asarray(scores[:2], float)), np.mean(np.asarray(scores[-2:], float))
         if not (last > 1.5 and last > 1.5 * first):
             return (f"the last two episodes scored {last:.2f} on average, the first two {first:.2f}: it did not"
                     " learn yet. Check each piece with its checker again")
         return None
 
     _exercise("check_capstone", [("the pieces are yours", yours), ("no terminal transitions", never_terminal),
-                                 ("it learned", learned)])
+                                 ("your TD target in the critic's loss", own_td_target), ("it learned", learned)])
 
 
 # ---------------------------------------------------------------------------

@@ -114,7 +114,7 @@ def test_ou_checker_names_what_is_wrong(wrong, reason):
 # -- the n-step TD target -----------------------------------------------------------------------
 
 
-def right_td_target(rewards, terminated, next_q, gamma):
+def right_td_target(rewards, next_q, terminated, gamma):
     alive, y = torch.ones(len(next_q)), torch.zeros(len(next_q))
     for k in range(rewards.shape[1]):
         y = y + alive * gamma**k * rewards[:, k]
@@ -122,34 +122,42 @@ def right_td_target(rewards, terminated, next_q, gamma):
     return y + alive * gamma ** rewards.shape[1] * next_q
 
 
-def vectorised_td_target(rewards, terminated, next_q, gamma):
+def vectorised_td_target(rewards, next_q, terminated, gamma):
+    n = rewards.shape[1]
+    alive_before = torch.cumprod(torch.cat([torch.ones(len(next_q), 1), 1 - terminated], dim=1), dim=1)
+    discounts = torch.as_tensor(gamma).reshape(-1, 1) ** torch.arange(n + 1, dtype=torch.float32)  # (B or 1, n + 1)
+    return (alive_before[:, :n] * discounts[:, :n] * rewards).sum(dim=1) + alive_before[:, n] * discounts[:, n] * next_q
+
+
+def broadcasts_a_tensor_gamma(rewards, next_q, terminated, gamma):
+    """Right for a number gamma; a (B,) gamma meets torch.arange(n) on the wrong axis."""
     n = rewards.shape[1]
     alive_before = torch.cumprod(torch.cat([torch.ones(len(next_q), 1), 1 - terminated], dim=1), dim=1)
     discounts = gamma ** torch.arange(n + 1, dtype=torch.float32)
     return (alive_before[:, :n] * discounts[:n] * rewards).sum(dim=1) + alive_before[:, n] * discounts[n] * next_q
 
 
-def bootstraps_with_gamma(rewards, terminated, next_q, gamma):
-    y = right_td_target(rewards, terminated, torch.zeros_like(next_q), gamma)
+def bootstraps_with_gamma(rewards, next_q, terminated, gamma):
+    y = right_td_target(rewards, torch.zeros_like(next_q), terminated, gamma)
     return y + (1 - terminated).prod(dim=1) * gamma * next_q
 
 
-def bootstraps_through_the_end(rewards, terminated, next_q, gamma):
-    y = right_td_target(rewards, terminated, torch.zeros_like(next_q), gamma)
+def bootstraps_through_the_end(rewards, next_q, terminated, gamma):
+    y = right_td_target(rewards, torch.zeros_like(next_q), terminated, gamma)
     return y + gamma ** rewards.shape[1] * next_q
 
 
-def counts_rewards_after_the_end(rewards, terminated, next_q, gamma):
+def counts_rewards_after_the_end(rewards, next_q, terminated, gamma):
     n = rewards.shape[1]
     return (gamma ** torch.arange(n) * rewards).sum(dim=1) + (1 - terminated).prod(dim=1) * gamma**n * next_q
 
 
-def undiscounted_rewards(rewards, terminated, next_q, gamma):
-    y = right_td_target(rewards, terminated, next_q, 1.0)
+def undiscounted_rewards(rewards, next_q, terminated, gamma):
+    y = right_td_target(rewards, next_q, terminated, 1.0)
     return y - (1 - terminated).prod(dim=1) * next_q + (1 - terminated).prod(dim=1) * gamma ** rewards.shape[1] * next_q
 
 
-def drops_the_terminal_reward(rewards, terminated, next_q, gamma):
+def drops_the_terminal_reward(rewards, next_q, terminated, gamma):
     alive_after = torch.cumprod(1 - terminated, dim=1)  # the classic slip: (1 - done) * (r + gamma q)
     y = (alive_after * gamma ** torch.arange(rewards.shape[1]) * rewards).sum(dim=1)
     return y + alive_after[:, -1] * gamma ** rewards.shape[1] * next_q
@@ -158,7 +166,7 @@ def drops_the_terminal_reward(rewards, terminated, next_q, gamma):
 def test_td_target_checker_passes_right_answers(capsys):
     rl.check_td_target(right_td_target)
     rl.check_td_target(vectorised_td_target)
-    assert capsys.readouterr().out.count("all 4 checks passed") == 2
+    assert capsys.readouterr().out.count("all 6 checks passed") == 2
 
 
 @pytest.mark.parametrize("wrong, reason", [
@@ -167,8 +175,11 @@ def test_td_target_checker_passes_right_answers(capsys):
     (counts_rewards_after_the_end, "belong to the next episode"),
     (undiscounted_rewards, "discount each reward"),
     (drops_the_terminal_reward, "reward of the step that ends the episode still counts"),
-    (lambda r, d, q, gamma: right_td_target(r, d, q, gamma)[:, None], "shape"),
-    (lambda r, d, q, gamma: (_ for _ in ()).throw(NotImplementedError("not written yet: the target")), "not written yet"),
+    (lambda r, q, d, gamma: right_td_target(r, q, d, gamma)[:, None], "shape"),
+    (lambda r, d, q, gamma: right_td_target(r, q, d, gamma), "td_target's order"),  # next_q and terminated swapped
+    (broadcasts_a_tensor_gamma, "a \\(B,\\) gamma is one discount per row"),
+    (lambda r, q, d, gamma: None, "return y as a torch tensor of shape \\(4,\\), got NoneType"),
+    (lambda r, q, d, gamma: (_ for _ in ()).throw(NotImplementedError("not written yet: the target")), "not written yet"),
 ])
 def test_td_target_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
@@ -184,7 +195,7 @@ def test_td_target_checker_agrees_with_the_library_on_n_step_transitions():
     _, _, ret, _, terminated, discount = transition
     next_q = torch.tensor([3.0, -2.0])
     library = rl.td_target(torch.tensor(ret), next_q, torch.tensor(terminated, dtype=torch.float64), torch.tensor(discount))
-    mine = right_td_target(torch.tensor(rewards).T, torch.tensor(done, dtype=torch.float32).T, next_q, 0.9)
+    mine = right_td_target(torch.tensor(rewards).T, next_q, torch.tensor(done, dtype=torch.float32).T, 0.9)
     torch.testing.assert_close(library.float(), mine)
 
 
@@ -293,9 +304,17 @@ def test_actor_loss_checker_names_what_is_wrong(wrong, reason):
 # -- the capstone ------------------------------------------------------------------------------
 
 
+def capstone_critic_loss(agent, batch):
+    """The capstone's critic loss: y from the learner's own TD target, a window of one summed return."""
+    with torch.no_grad():
+        next_q = agent.critic_targets[0](batch.next_obs, agent.actor_target(batch.next_obs)).squeeze(1)
+        y = right_td_target(batch.rewards[:, None], next_q, batch.terminated[:, None], batch.discounts)
+    return ((agent.critics[0](batch.obs, batch.actions).squeeze(1) - y) ** 2).mean()
+
+
 class MyAgent(rl.DDPGAgent):
     def critic_loss(self, batch):
-        return right_critic_loss(self, batch)
+        return capstone_critic_loss(self, batch)
 
     def actor_loss(self, batch):
         return right_actor_loss(self, batch)
@@ -309,6 +328,11 @@ class MyUpdateAgent(MyAgent):
     def learn(self, batch):
         self.updates += 1
         return learn_with()(self, batch)
+
+
+class InlineTargetAgent(MyUpdateAgent):
+    def critic_loss(self, batch):  # right, but y written inline instead of with the learner's TD target
+        return right_critic_loss(self, batch)
 
 
 class MyNoise(rl.OUNoise):
@@ -327,8 +351,8 @@ def capstone_agent(terminal=False, agent_class=None):
 
 
 def test_capstone_checker_passes_own_pieces_that_learned(capsys):
-    rl.check_capstone(capstone_agent(), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1])
-    assert "all 3 checks passed" in capsys.readouterr().out
+    rl.check_capstone(capstone_agent(), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1], right_td_target)
+    assert "all 4 checks passed" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("agent, scores, reason", [
@@ -336,10 +360,13 @@ def test_capstone_checker_passes_own_pieces_that_learned(capsys):
     (lambda: capstone_agent(terminal=True), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1], "stored as terminal"),
     (capstone_agent, [0.6, 0.7, 0.6, 0.8, 0.7, 0.6], "did not learn"),
     (lambda: capstone_agent(agent_class=MyAgent), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1], "MyAgent.learn is still the library's"),
+    (lambda: capstone_agent(agent_class=InlineTargetAgent), [0.6, 0.8, 1.2, 1.9, 2.6, 3.1],
+     "InlineTargetAgent.critic_loss never calls right_td_target"),
+    (capstone_agent, [np.full(2, 0.6)] * 6, "episode 1's score is ndarray of shape \\(2,\\): run_episode returns one number"),
 ])
 def test_capstone_checker_names_what_is_wrong(agent, scores, reason):
     with pytest.raises(AssertionError, match=reason):
-        rl.check_capstone(agent(), scores)
+        rl.check_capstone(agent(), scores, right_td_target)
 
 
 # -- soft update -------------------------------------------------------------------------------
