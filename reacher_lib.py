@@ -2673,14 +2673,15 @@ def _loss_exercise_agent(action_l2: float = 0.0) -> tuple[DDPGAgent, Batch]:
     return agent, batch
 
 
-def _matching(got: float, want: float, mistakes: list[tuple[float, str]]) -> str | None:
-    """None if `got` is `want`; else the message of the first mistake whose value it is."""
+def _matching(got: float, want: float, mistakes: list[tuple[float, str]], terms: str) -> str | None:
+    """None if `got` is `want`; else the message of the first mistake whose value it is, or else
+    the formula's `terms`, to compare one by one."""
     if math.isclose(got, want, rel_tol=1e-4, abs_tol=1e-9):
         return None
     for wrong, message in mistakes:
         if math.isclose(got, wrong, rel_tol=1e-4, abs_tol=1e-9):
             return message
-    return f"expected {want:.6g} on the checker's batch, got {got:.6g}"
+    return f"expected {want:.6g} on the checker's batch, got {got:.6g}, which no classic mistake gives: check {terms}"
 
 
 def _parameters_changed(modules: list[nn.Module], before: list[torch.Tensor]) -> bool:
@@ -2746,7 +2747,10 @@ def check_critic_loss(fn: Callable) -> None:
                    + (f" of shape {tuple(loss.shape)}" if isinstance(loss, torch.Tensor) else "")
         if _parameters_changed(networks, before):
             return "computing the loss changed the networks' weights: return the loss, `learn` does the optimiser's step"
-        return _matching(float(loss.detach()), want, mistakes)
+        return _matching(float(loss.detach()), want, mistakes,
+                         "each term: q = agent.critics[0](batch.obs, batch.actions).squeeze(1), (B,); next_q from"
+                         " the target networks, (B,); y = batch.rewards + batch.discounts * (1 - batch.terminated) *"
+                         " next_q, (B,); the loss ((q - y) ** 2).mean()")
 
     def gradients() -> str | None:
         for m in networks:
@@ -2817,7 +2821,10 @@ def check_actor_loss(fn: Callable) -> None:
             if any(p.grad is not None for m in (critic, target_critic) for p in m.parameters()):
                 return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
                         " loss and let `learn` take gradients for the actor's weights only")
-            return _matching(float(loss.detach()), want, mistakes)
+            return _matching(float(loss.detach()), want, mistakes,
+                             "each term: actions = agent.actor_local(batch.obs), (B, 4); q = agent.critics[0]"
+                             "(batch.obs, actions), (B, 1); the loss -q.mean() + agent.config.action_l2 *"
+                             " (actions ** 2).mean()")
         return value
 
     plain_agent, batch = _loss_exercise_agent()

@@ -292,6 +292,9 @@ def test_actor_loss_checker_passes_a_right_answer_and_the_library(capsys):
     (lambda agent, batch: -agent.critics[0](batch.obs, agent.actor_target(batch.obs)).mean(), "agent.actor_local"),
     (lambda agent, batch: -agent.critics[0](batch.obs, agent.actor_local(batch.obs)).sum(), "mean, not sum"),
     (plain_actor_loss, "action_l2 = 0.003: add the penalty"),
+    (lambda agent, batch: plain_actor_loss(agent, batch)
+     + agent.config.action_l2 * (agent.actor_local(batch.obs) ** 2).sum(dim=1).mean(), "4 times too strong"),
+    (lambda agent, batch: 2 * right_actor_loss(agent, batch), "no classic mistake gives: check each term"),
     (lambda agent, batch: 2 * plain_actor_loss(agent, batch) - right_actor_loss(agent, batch), "pushes the actions toward"),
     (actor_loss_stepping_the_critic, "critic's weights changed"),
     (actor_loss_with_backward, "gradients into the critic"),
@@ -544,6 +547,12 @@ def learn_with(zero_critic=True, zero_actor=True, clip=True, joint=False, actor_
     return learn
 
 
+def learn_moving_the_actors_target_twice(agent, batch):
+    losses = learn_with()(agent, batch)
+    rl.soft_update(local=agent.actor_local, target=agent.actor_target, tau=agent.config.tau)
+    return losses
+
+
 def test_learn_checker_passes_a_right_answer_and_the_library(capsys):
     rl.check_learn(learn_with())
     rl.check_learn(lambda agent, batch: agent.learn(batch))
@@ -561,6 +570,7 @@ def test_learn_checker_passes_a_right_answer_and_the_library(capsys):
     (learn_with(targets=False), "targets did not move"),
     (learn_with(returns=False), "return the two losses"),
     (lambda agent, batch: {"critic_loss": 0.0, "actor_loss": 0.0}, "nothing changed"),
+    (learn_moving_the_actors_target_twice, "the actor's target is not DDPG's update"),
     (lambda agent, batch: (_ for _ in ()).throw(NotImplementedError("not written yet: the update")), "not written yet"),
 ])
 def test_learn_checker_names_what_is_wrong(wrong, reason):
