@@ -41,12 +41,14 @@ import os
 import pickle
 import select
 import shutil
+import shlex
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+import traceback
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Iterator, NamedTuple
@@ -2342,16 +2344,32 @@ def _peak_memory_mib() -> float | None:
 #
 # Each notebook's exercise ends with a call to one of these: it runs your code on cases whose
 # answer is known, and says what is wrong in the words of the lesson (the common mistakes have
-# their own messages). `_exercise` runs the checks and raises one AssertionError naming the first
+# their own messages). `_exercise` runs the checks and raises one CheckFailed naming the first
 # that fails.
+
+NOT_WRITTEN = "not written yet"  # how a blank left by `python reacher_lib.py exercises` starts its message
+
+
+class CheckFailed(AssertionError):
+    """What a checker found wrong, in words. Jupyter shows it as that one line, without frames
+    from inside the checker, where the mistake was noticed and not made: IPython asks an exception
+    for `_render_traceback_`. If the learner's code raised, its own frames (those outside this
+    module) come first. Plain Python and pytest print the usual traceback."""
+
+    def _render_traceback_(self) -> list[str]:
+        cause = self.__cause__
+        frames = [] if cause is None else [frame for frame in traceback.extract_tb(cause.__traceback__)
+                                           if os.path.abspath(frame.filename) != os.path.abspath(__file__)]
+        header = ["Traceback (most recent call last; the checker's frames left out):"] if frames else []
+        return [*header, *(entry.rstrip("\n") for entry in traceback.format_list(frames)), f"{type(self).__name__}: {self}"]
 
 
 def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
     """Run an exercise's checks in order; each returns None when right, else what is wrong.
 
-    Raises AssertionError on the first wrong answer, saying in words what is wrong; prints one
-    line when everything is right. A blank left by `python reacher_lib.py exercises` (its
-    `raise NotImplementedError`) is "not written yet", not a traceback from inside the check.
+    Raises CheckFailed (an AssertionError) on the first wrong answer, saying in words what is
+    wrong; prints one line when everything is right. A blank left by `python reacher_lib.py
+    exercises` (its `raise NotImplementedError`) is "not written yet", said once.
     """
     for what, check in checks:
         try:
@@ -2359,12 +2377,13 @@ def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> 
         except AssertionError:
             raise
         except NotImplementedError as exc:
-            raise AssertionError(f"{name}: not written yet: {exc or 'replace raise NotImplementedError by your code'}"
-                                 ) from None
+            blank = str(exc) or "replace raise NotImplementedError by your code"
+            raise CheckFailed(f"{name}: {blank if blank.startswith(NOT_WRITTEN) else f'{NOT_WRITTEN}: {blank}'}"
+                              ) from None
         except Exception as exc:  # the learner's code crashed: say where, in their words
-            problem = f"it raised {type(exc).__name__}: {exc}"
+            raise CheckFailed(f"{name}: {what}: it raised {type(exc).__name__}: {exc}") from exc
         if problem:
-            raise AssertionError(f"{name}: {what}: {problem}")
+            raise CheckFailed(f"{name}: {what}: {problem}")
     print(f"{name}: all {len(checks)} checks passed" if len(checks) > 1 else f"{name}: the check passed")
 
 
@@ -3626,7 +3645,7 @@ def blank_solutions(source: str) -> str:
             above = out[-1].strip() if out else ""
             hint = above.lstrip("# ").rstrip() if above.startswith("#") else "this part"
             indent = line[:len(line) - len(line.lstrip())]
-            out.append(f"{indent}raise NotImplementedError({('not written yet: ' + hint)!r})")
+            out.append(f"{indent}raise NotImplementedError({f'{NOT_WRITTEN}: {hint}'!r})")
         elif line.strip() == end:
             if not inside:
                 raise ValueError(f"line {number}: {end} without {begin}")
