@@ -3016,12 +3016,19 @@ def greedy_policy(agent: DDPGAgent) -> Callable[[np.ndarray], np.ndarray]:
 
 
 def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLVE_THRESHOLD, ax=None):
-    """Episode scores, their trailing window mean, the solve threshold and the solving episode."""
+    """Episode scores, their trailing window mean, the solve threshold and the solving episode.
+
+    The window's mean starts at the episode that fills the window (100); before it, a thinner line
+    is the mean of the episodes so far, which the solve criterion does not count."""
     ax = ax or plt.figure(figsize=(8, 4)).gca()
     scores, means = np.asarray(history.episode_scores), np.asarray(history.window_means)
-    episodes = np.arange(1, len(scores) + 1)
+    episodes, full = np.arange(1, len(scores) + 1), history.window - 1  # index of the first full window
     ax.plot(episodes, scores, color="tab:blue", alpha=0.6, label="episode score (mean over arms)")
-    ax.plot(episodes, means, color="tab:orange", lw=2, label=f"trailing mean of {history.window} episodes")
+    if full > 0 and len(means):
+        ax.plot(episodes[:full + 1], means[:full + 1], color="tab:orange", lw=1, ls="--",
+                label=f"mean so far (fewer than {history.window} episodes)")
+    if len(means) > full:
+        ax.plot(episodes[full:], means[full:], color="tab:orange", lw=2, label=f"mean of the last {history.window} episodes")
     ax.axhline(threshold, color="green", ls="--", label=f"solved: +{threshold:g}")
     if history.solved_at:
         ax.axvline(history.solved_at, color="grey", ls=":", label=f"solved at episode {history.solved_at}")

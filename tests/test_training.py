@@ -280,13 +280,22 @@ def test_evaluate_runs_without_noise_and_repeats_under_a_seed():
 def test_plot_scores_draws_scores_window_and_threshold():
     import matplotlib
     matplotlib.use("Agg")
-    tracker = rl.ScoreTracker(window=2)
-    for score in (10.0, 31.0, 35.0):
+    tracker = rl.ScoreTracker(window=3)
+    for score in (10.0, 31.0, 35.0, 36.0):
         tracker.add([score])
     ax = rl.plot_scores(tracker)
-    labels = [line.get_label() for line in ax.get_lines()]
-    assert any("episode score" in l for l in labels) and any("solved at episode 3" in l for l in labels)
-    np.testing.assert_allclose(ax.get_lines()[1].get_ydata(), [10.0, 20.5, 33.0])
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert "episode score (mean over arms)" in lines and "solved at episode 4" in lines
+    # the window's mean from the episode that fills the window; before it, labelled as the mean so far
+    window, so_far = lines["mean of the last 3 episodes"], lines["mean so far (fewer than 3 episodes)"]
+    np.testing.assert_allclose(window.get_xdata(), [3, 4])
+    np.testing.assert_allclose(window.get_ydata(), [76 / 3, 34.0])
+    np.testing.assert_allclose(so_far.get_xdata(), [1, 2, 3])
+    np.testing.assert_allclose(so_far.get_ydata(), [10.0, 20.5, 76 / 3])
+    short = rl.ScoreTracker(window=3)
+    short.add([10.0])
+    labels = [line.get_label() for line in rl.plot_scores(short).get_lines()]
+    assert "mean so far (fewer than 3 episodes)" in labels and "mean of the last 3 episodes" not in labels
 
 
 def test_a_recorded_episode_holds_frames_hands_and_goals_and_saves_as_a_gif(tmp_path):
