@@ -3636,7 +3636,10 @@ def plot_scaling(rows: list[dict], ax=None):
 
 #: nbgrader's markers around each solution in the shipped notebooks (a teacher's nbgrader takes them as they are)
 SOLUTION_MARKERS = ("### BEGIN SOLUTION", "### END SOLUTION")
-NOTEBOOKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "notebooks")
+MODULE_FOLDER = os.path.dirname(os.path.abspath(__file__))
+NOTEBOOKS = os.path.join(MODULE_FOLDER, "notebooks")
+#: How a shipped notebook imports the module, from one folder up; a learner's copy imports its own copy
+SHIPPED_IMPORT, LEARNER_IMPORT = 'sys.path.insert(0, "..")', 'sys.path.insert(0, ".")  # reacher_lib.py lives in this folder'
 
 
 def blank_solutions(source: str) -> str:
@@ -3664,14 +3667,24 @@ def blank_solutions(source: str) -> str:
     return "\n".join(out)
 
 
+def _import_from_here(source: str) -> str:
+    """`source` with a shipped notebook's import line (SHIPPED_IMPORT and its comment) made LEARNER_IMPORT."""
+    lines = source.split("\n")
+    for i, line in enumerate(lines):
+        if line.strip().startswith(SHIPPED_IMPORT):
+            lines[i] = line[:len(line) - len(line.lstrip())] + LEARNER_IMPORT
+    return "\n".join(lines)
+
+
 def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEBOOKS) -> list[str]:
-    """Write the learner's folder `out`, which works on its own: every notebook of `notebooks`,
-    pointed at this reacher_lib.py wherever `out` is; in those that hold solutions the solutions are
+    """Write the learner's folder `out`, which runs wherever it is moved, zipped or handed out:
+    every notebook of `notebooks`, importing a copy of this reacher_lib.py that lies beside them (with
+    requirements.txt, if it lies beside this one); in those that hold solutions the solutions are
     blanked (`blank_solutions`) and the outputs cleared, the others keep their outputs to read; and
     the pictures and data the notebooks open (the shipped agent, the GIF, the recorded runs), so
     that every link between them works. Returns the paths of the notebooks with exercises."""
     os.makedirs(out, exist_ok=True)
-    here, written = os.path.dirname(os.path.abspath(__file__)), []
+    written = []
     for name in sorted(os.listdir(notebooks)):
         source_path = os.path.join(notebooks, name)
         if name.startswith(".") or name == "__pycache__":
@@ -3693,15 +3706,17 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
             if exercises:
                 source = blank_solutions(source)
                 cell["outputs"], cell["execution_count"] = [], None
-            cell["source"] = source.replace('sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
-                                            f"sys.path.insert(0, {here!r})  # where reacher_lib.py lives"
-                                            ).splitlines(keepends=True)
+            cell["source"] = _import_from_here(source).splitlines(keepends=True)
         path = os.path.join(out, name)
         with open(path, "w") as f:
             json.dump(notebook, f, indent=1, ensure_ascii=False)
             f.write("\n")
         if exercises:
             written.append(path)
+    shutil.copyfile(os.path.abspath(__file__), os.path.join(out, "reacher_lib.py"))  # the name the notebooks import
+    requirements = os.path.join(MODULE_FOLDER, "requirements.txt")
+    if os.path.isfile(requirements):
+        shutil.copy2(requirements, out)
     return written
 
 
@@ -3710,11 +3725,42 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
 # ---------------------------------------------------------------------------
 
 
-#: The trained agent shipped with the package (see notebooks/trained_agent.md for how it was made).
-SHIPPED_CHECKPOINT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "notebooks", "trained_agent.pt")
+#: The trained agent shipped with the package (see notebooks/trained_agent.md for how it was made);
+#: a learner's exercises folder holds it beside its copy of the module.
+SHIPPED_CHECKPOINT = os.path.join(NOTEBOOKS if os.path.isdir(NOTEBOOKS) else MODULE_FOLDER, "trained_agent.pt")
 
 
 EVALUATION_SEED = 1000  # `evaluate` and `render` start here: seeds 0 to 999 are for training runs
+
+
+def _command(*words: str) -> str:
+    """The shell line that runs this module with `words`, each quoted as the shell needs."""
+    return " ".join(["python reacher_lib.py", *map(shlex.quote, words)])
+
+
+def _recorded_budget(folder: str) -> int | None:
+    """The episode budget of the run in `folder`, from its summary.json; None if it records none."""
+    try:
+        with open(os.path.join(folder, "summary.json")) as f:
+            return json.load(f).get("max_episodes")
+    except (OSError, ValueError):
+        return None
+
+
+def _run_to_train(args: argparse.Namespace) -> tuple[DDPGConfig, int, int, int]:
+    """The configuration, arms, seed and episode budget of the run to train: the command line's,
+    or with `--resume` the run's own, as its checkpoint and summary.json record them."""
+    config, arms, seed = args.config, args.arms or NUM_ARMS, 0 if args.seed is None else args.seed
+    budget = args.max_episodes
+    if args.resume:
+        try:
+            saved = DDPGAgent.from_checkpoint(os.path.join(args.resume, "checkpoint.pt"))
+        except (OSError, ValueError) as exc:
+            sys.exit(f"reacher_lib.py: train --resume: nothing to resume: {exc}")
+        config, arms = saved.config, saved.num_arms
+        seed = saved.seed if saved.seed is not None else 0  # 0: the default of runs that did not record it
+        budget = budget or _recorded_budget(args.resume)
+    return config, arms, seed, budget or (ONE_ARM_MAX_EPISODES if arms == 1 else MAX_EPISODES)
 
 
 def _cmd_train(args: argparse.Namespace) -> None:
@@ -3722,19 +3768,11 @@ def _cmd_train(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
     out = args.resume or args.out
     checkpoint = os.path.join(out, "checkpoint.pt")
-    config, arms, seed = args.config, args.arms or NUM_ARMS, 0 if args.seed is None else args.seed
-    if args.resume:  # the run goes on with its own configuration, arms and seed
-        try:
-            saved = DDPGAgent.from_checkpoint(checkpoint)
-        except (OSError, ValueError) as exc:
-            sys.exit(f"reacher_lib.py: train --resume: nothing to resume: {exc}")
-        config, arms = saved.config, saved.num_arms
-        seed = saved.seed if saved.seed is not None else 0  # 0: the default of runs that did not record it
+    config, arms, seed, budget = _run_to_train(args)
     _make_writable_folder(out, "train")
     with ReacherEnv(arms, seed=seed) as env:
         agent = DDPGAgent.for_env(env, config, seed=seed)
         try:
-            budget = args.max_episodes or (ONE_ARM_MAX_EPISODES if arms == 1 else MAX_EPISODES)
             history = train(env, agent, budget, checkpoint=checkpoint, resume=bool(args.resume),
                             progress=not args.quiet, overlap=not args.no_overlap)
         except ValueError as exc:  # for example a checkpoint of another configuration or arm
@@ -3742,16 +3780,19 @@ def _cmd_train(args: argparse.Namespace) -> None:
         agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
     history.write_csv(os.path.join(out, "scores.csv"))
     _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
-    history.write_summary(os.path.join(out, "summary.json"), seed=seed, num_arms=arms, overlap=not args.no_overlap,
-                          config=dataclasses.asdict(config),
+    history.write_summary(os.path.join(out, "summary.json"), seed=seed, num_arms=arms, max_episodes=budget,
+                          overlap=not args.no_overlap, config=dataclasses.asdict(config),
                           torch_threads=learner_threads(not args.no_overlap), resumed=bool(args.resume),
                           command=" ".join(["python reacher_lib.py", *args.argv]))
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
     episodes = len(history.episode_scores)
     window = f", last {min(history.window, episodes)}-episode mean {history.window_means[-1]:.2f}" if episodes else ""
     print(f"{solved}: {episodes} episodes, {history.wall_seconds / 60:.1f} minutes{window}; wrote {out}/")
+    agent_path = os.path.join(out, "agent.pt")
+    print(f"score your agent without noise: {_command('evaluate', agent_path)}")
+    print(f"watch it: {_command('render', agent_path, '--out', os.path.join(out, 'arms.gif'))}")
     if history.interrupted:  # Ctrl-C: everything is saved; tell the shell it was interrupted
-        print(f"interrupted: continue with `python reacher_lib.py train --resume {out}`", file=sys.stderr)
+        print(f"interrupted: continue with `{_command('train', '--resume', out)}`", file=sys.stderr)
         sys.exit(130)
 
 
@@ -3782,17 +3823,32 @@ def _load_agent(path: str) -> DDPGAgent:
         sys.exit(f"reacher_lib.py: {exc}")
 
 
+def _progress(what: str, total: int, unit: str, quiet: bool) -> tqdm:
+    """The progress bar of a command that runs for more than a few seconds, on stderr."""
+    return tqdm(desc=what, total=total, unit=unit, disable=quiet, file=sys.stderr, dynamic_ncols=True)
+
+
+def _ticking(policy: Callable[[np.ndarray], np.ndarray], bar: tqdm) -> Callable[[np.ndarray], np.ndarray]:
+    """`policy`, moving `bar` on by one at each step it takes."""
+    def policy_with_progress(obs: np.ndarray) -> np.ndarray:
+        bar.update()
+        return policy(obs)
+    return policy_with_progress
+
+
 def _cmd_evaluate(args: argparse.Namespace) -> None:
     agent = _load_agent(args.checkpoint)
-    with ReacherEnv(agent.num_arms, seed=args.seed) as env:
-        scores = evaluate(env, greedy_policy(agent), args.episodes, seed=args.seed).mean(axis=1)
+    with ReacherEnv(agent.num_arms, seed=args.seed) as env, \
+            _progress("evaluate", args.episodes * env.max_steps, "step", args.quiet) as bar:
+        scores = evaluate(env, _ticking(greedy_policy(agent), bar), args.episodes, seed=args.seed).mean(axis=1)
     result = {"checkpoint": args.checkpoint, "episodes": args.episodes, "seed": args.seed,
               "mean_score": float(scores.mean()), "std_score": float(scores.std()),
               "min_score": float(scores.min()), "max_score": float(scores.max())}
     if args.json:
         print(json.dumps(result))
         return
-    print(f"{args.episodes} episode(s), {agent.num_arms} arms, seed {args.seed}: mean score"
+    which = "the shipped agent" if os.path.abspath(args.checkpoint) == SHIPPED_CHECKPOINT else args.checkpoint
+    print(f"{which}, {args.episodes} episode(s), {agent.num_arms} arms, seed {args.seed}: mean score"
           f" {result['mean_score']:.2f} +- {result['std_score']:.2f} (from {result['min_score']:.2f}"
           f" to {result['max_score']:.2f})")
 
@@ -3800,19 +3856,26 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 def _cmd_render(args: argparse.Namespace) -> None:
     agent = _load_agent(args.checkpoint)
     _make_writable_folder(os.path.dirname(os.path.abspath(args.out)), "render")
-    with ReacherEnv(agent.num_arms, seed=args.seed) as env:
-        recording = record_episode(env, greedy_policy(agent), seed=args.seed, steps=args.steps, every=args.every)
+    with ReacherEnv(agent.num_arms, seed=args.seed) as env, \
+            _progress("render", min(args.steps, env.max_steps), "step", args.quiet) as bar:
+        recording = record_episode(env, _ticking(greedy_policy(agent), bar), seed=args.seed, steps=args.steps,
+                                   every=args.every)
+        steps, episode_steps = len(recording["hand"]), env.max_steps
     save_gif(recording["frames"], args.out)
-    print(f"wrote {args.out}: {len(recording['frames'])} frames, arms' mean score over {args.steps} steps"
-          f" {recording['scores'].mean():.2f}")
+    most = steps * PHYSICS_STEPS_PER_STEP * REWARD_PER_PHYSICS_STEP  # the hand in its goal all the time
+    score = recording["scores"].mean()
+    print(f"wrote {args.out}: {len(recording['frames'])} frames, steps 1 to {steps} of {episode_steps}; mean score"
+          f" {score:.2f} of at most {most:.4g} in them ({score * episode_steps / steps:.1f} an episode at that rate)")
 
 
 def _cmd_baselines(args: argparse.Namespace) -> None:
-    with ReacherEnv(args.arms, seed=args.seed) as env:
-        rows = {
-            "random": evaluate(env, random_policy(env, seed=args.seed), args.episodes, seed=args.seed),
-            "scripted": evaluate(env, scripted_policy(env), args.episodes, seed=args.seed),
-        }
+    with ReacherEnv(args.arms, seed=args.seed) as env, \
+            _progress("baselines", 2 * args.episodes * env.max_steps, "step", args.quiet) as bar:
+        policies = {"random": random_policy(env, seed=args.seed), "scripted": scripted_policy(env)}
+        rows = {}
+        for name, policy in policies.items():
+            bar.set_description(f"baselines: {name}")
+            rows[name] = evaluate(env, _ticking(policy, bar), args.episodes, seed=args.seed)
     summary = {name: {"mean_score": float(s.mean()), "min_arm": float(s.min()), "max_arm": float(s.max())}
                for name, s in rows.items()}
     if args.json:
@@ -3823,21 +3886,26 @@ def _cmd_baselines(args: argparse.Namespace) -> None:
         print(f"  {name:9s} mean score {row['mean_score']:6.2f}  (arms from {row['min_arm']:.2f} to {row['max_arm']:.2f})")
 
 
-def _cmd_bench(args: argparse.Namespace) -> None:
-    result = {"environment": benchmark_environment(args.arms, args.steps, args.repeats),
-              "learner": benchmark_learner(repeats=args.repeats),
-              "training": benchmark_training(),
-              "loops": benchmark_loops(),
-              "scaling": benchmark_scaling(tuple(args.scaling))}
-    if args.plot:
-        ax = plot_scaling(result["scaling"])
-        ax.set_title("reacher_lib bench: one episode's cost")
-        _save_figure(ax, args.plot)
-    if args.json:
-        print(json.dumps(result))
-        return
+def _run_benchmarks(args: argparse.Namespace) -> dict:
+    """`bench`'s five measurements, one after the other, with a bar that names the one running."""
+    parts = {"environment": lambda: benchmark_environment(args.arms, args.steps, args.repeats),
+             "learner": lambda: benchmark_learner(repeats=args.repeats),
+             "training": benchmark_training,
+             "loops": benchmark_loops,
+             "scaling": lambda: benchmark_scaling(tuple(args.scaling))}
+    result = {}
+    with _progress("bench", len(parts), "part", args.quiet) as bar:
+        for name, measure in parts.items():
+            bar.set_description(f"bench: {name}")
+            result[name] = measure()
+            bar.update()
+    return result
+
+
+def _print_bench(result: dict, repeats: int) -> None:
+    """What `bench` measured, as tables."""
     env, learner, split = result["environment"], result["learner"], result["training"]
-    print(f"environment, {env['num_arms']} arms, best of {args.repeats} runs of {env['steps']} steps:")
+    print(f"environment, {env['num_arms']} arms, best of {repeats} runs of {env['steps']} steps:")
     print(f"  {env['env_steps_per_second']:8.0f} steps/s   {env['arm_steps_per_second']:8.0f} arm-steps/s"
           f"   {env['episode_seconds']:.2f} s per 1000-step episode")
     print(f"  bare PyBullet: {env['bare_physics_steps_per_second']:8.0f} physics steps/s;"
@@ -3871,18 +3939,40 @@ def _cmd_bench(args: argparse.Namespace) -> None:
     for row in result["scaling"]:
         print(f"  {row['num_arms']:5d}   {row['env_episode_seconds']:11.2f}   {row['learner_episode_seconds']:7.2f}"
               f"   {row['arm_steps_per_second']:11.0f}")
+
+
+def _cmd_bench(args: argparse.Namespace) -> None:
+    if args.plot:  # a path that takes no file is said now, not after the run
+        _make_writable_folder(os.path.dirname(os.path.abspath(args.plot)), "bench --plot")
+    result = _run_benchmarks(args)
+    if args.plot:
+        ax = plot_scaling(result["scaling"])
+        ax.set_title("reacher_lib bench: one episode's cost")
+        _save_figure(ax, args.plot)
+    if args.json:
+        print(json.dumps(result))
+        return
+    _print_bench(result, args.repeats)
     if args.plot:
         print(f"plot: {args.plot}")
 
 
 def _cmd_exercises(args: argparse.Namespace) -> None:
+    if not os.path.isdir(NOTEBOOKS):
+        sys.exit(f"reacher_lib.py: exercises: no notebooks/ beside {os.path.abspath(__file__)}: write the exercises"
+                 " from the clone, whose notebooks hold the solutions")
+    out, notebooks = os.path.realpath(args.out), os.path.realpath(NOTEBOOKS)
+    if out == os.path.realpath(MODULE_FOLDER) or os.path.commonpath([out, notebooks]) == notebooks:
+        sys.exit(f"reacher_lib.py: exercises: --out {args.out} would write over the clone's own notebooks and module:"
+                 " give a folder of its own")
     _make_writable_folder(args.out, "exercises")
     paths = write_exercises(args.out)
-    print(f"wrote {args.out}/, every notebook with its pictures and data; these {len(paths)} have their"
-          f" solutions taken out:")
+    print(f"wrote {args.out}/, every notebook with its pictures and data and a copy of reacher_lib.py; these"
+          f" {len(paths)} have their solutions taken out:")
     for path in paths:
         print(f"  {os.path.basename(path)}")
-    print(f"open them with `jupyter lab {args.out}`; each checker tells you what is right and what is not")
+    print(f"open them with `jupyter lab {args.out}`; each checker tells you what is right and what is not;"
+          " the folder runs wherever it is moved")
 
 
 def _config_setting(text: str) -> tuple[str, object]:
@@ -3905,6 +3995,23 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
 
 
+def _seed(text: str) -> int:
+    """A seed: a whole number from 0 up (NumPy's generators, which draw the goals, take no negative one)."""
+    try:
+        return _check_positive_int(int(text), "the seed", minimum=0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a seed, a whole number from 0 up, got {text!r}") from None
+
+
+def _file_ending(suffix: str) -> Callable[[str], str]:
+    """An argparse type: a file name ending in `suffix`, the format the command writes."""
+    def file_name(text: str) -> str:
+        if not text.lower().endswith(suffix) or len(os.path.basename(text)) <= len(suffix):
+            raise argparse.ArgumentTypeError(f"expected a file name ending in {suffix}, got {text!r}")
+        return text
+    return file_name
+
+
 MAX_TRAINING_ARMS = 100  # `train --arms`: the benchmarks' largest count; more is possible from Python
 
 
@@ -3915,83 +4022,114 @@ def _arm_count(text: str) -> int:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="reacher_lib.py", description=__doc__.splitlines()[0])
-    commands = parser.add_subparsers(dest="command", required=True)
+def _add_train_command(commands) -> None:
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
-    train_cmd.add_argument("--seed", type=int, help="seeds the networks, the noise, the replay and the goals (default 0)")
-    train_cmd.add_argument("--max-episodes", type=_positive_int,
-                           help=f"stop here if not solved before (default {MAX_EPISODES}, one arm {ONE_ARM_MAX_EPISODES})")
+    train_cmd.add_argument("--seed", type=_seed, metavar="S", help="seeds the networks, the noise, the replay and the goals"
+                           " (default: 0)")
+    train_cmd.add_argument("--max-episodes", type=_positive_int, metavar="N", help=f"stop here if not solved before"
+                           f" (default: {MAX_EPISODES}, one arm {ONE_ARM_MAX_EPISODES}; with --resume, the run's own)")
     one_arm = " ".join(f"--set {field}={value}" for field, value in ONE_ARM_SETTINGS.items())
-    train_cmd.add_argument("--arms", type=_arm_count, help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default"
-                           f" {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
+    train_cmd.add_argument("--arms", type=_arm_count, metavar="N", help=f"arms to train on, 1 to {MAX_TRAINING_ARMS}"
+                           f" (default: {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
                            f" arm learns with ONE_ARM_SETTINGS, as if given {one_arm} (the README's one-arm"
                            " results); a --set of yours goes on top")
-    train_cmd.add_argument("--out", default="runs/train", help="folder for checkpoint.pt, agent.pt, scores.csv, "
-                           "scores.png and summary.json (default: runs/train)")
-    train_cmd.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_cmd.add_argument("--out", default="runs/train", metavar="DIR", help="folder for checkpoint.pt, agent.pt, scores.csv, "
+                           "scores.png and summary.json (default: %(default)s)")
+    train_cmd.add_argument("--quiet", action="store_true", help="no progress bar (default: one on stderr)")
     train_cmd.add_argument("--set", type=_config_setting, action="append", default=[], metavar="FIELD=VALUE",
-                           help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable)")
-    train_cmd.add_argument("--threads", type=_positive_int, help="torch threads (default: torch's choice)")
+                           help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable;"
+                           " default: none, DDPGConfig's defaults)")
+    train_cmd.add_argument("--threads", type=_positive_int, metavar="N", help="torch threads (default: torch's choice)")
     train_cmd.add_argument("--no-overlap", action="store_true", help="step the arms in this process, one thing at"
                            " a time, as the notebooks teach (default: the arms step in a second process while the"
                            " agent learns; both are deterministic)")
     train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
-                           " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig, arms"
-                           " and seed; the replay buffer starts empty (checkpoints do not hold it)")
-    train_cmd.set_defaults(run=_cmd_train)
+                           " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig, arms,"
+                           " seed and --max-episodes; the replay buffer starts empty (checkpoints do not hold it) (default: a new run)")
+    train_cmd.set_defaults(run=_cmd_train, command_parser=train_cmd)
+
+
+def _add_agent_commands(commands) -> None:
+    """`evaluate` and `render`: what a trained agent does."""
+    checkpoint = dict(nargs="?", default=SHIPPED_CHECKPOINT, help="a checkpoint from `train` (its agent.pt) or"
+                      " `DDPGAgent.save` (default: the shipped agent, notebooks/trained_agent.pt)")
+    seed = dict(type=_seed, default=EVALUATION_SEED, metavar="S", help="seeds the episodes' goals (default: %(default)s)")
+    quiet = dict(action="store_true", help="no progress bar (default: one on stderr)")
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
-    evaluate_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT,
-                              help="a checkpoint from `train` or `DDPGAgent.save` (default: the shipped agent)")
-    evaluate_cmd.add_argument("--episodes", type=_positive_int, default=5, help="greedy episodes to play (default 5)")
-    evaluate_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED,
-                              help=f"seeds the episodes' goals (default {EVALUATION_SEED})")
-    evaluate_cmd.add_argument("--json", action="store_true", help="print one JSON object")
+    evaluate_cmd.add_argument("checkpoint", **checkpoint)
+    evaluate_cmd.add_argument("--episodes", type=_positive_int, default=5, metavar="N",
+                              help="greedy episodes to play (default: %(default)s)")
+    evaluate_cmd.add_argument("--seed", **seed)
+    evaluate_cmd.add_argument("--json", action="store_true", help="print one JSON object (default: a line of text)")
+    evaluate_cmd.add_argument("--quiet", **quiet)
     evaluate_cmd.set_defaults(run=_cmd_evaluate)
     render_cmd = commands.add_parser("render", help="save an animated GIF of a trained agent's arms")
-    render_cmd.add_argument("checkpoint", nargs="?", default=SHIPPED_CHECKPOINT)
-    render_cmd.add_argument("--out", required=True, help="the GIF file to write")
-    render_cmd.add_argument("--steps", type=_positive_int, default=250, help="steps to record (default 250 = 20 s)")
-    render_cmd.add_argument("--every", type=_positive_int, default=5, help="record every N-th step")
-    render_cmd.add_argument("--seed", type=int, default=EVALUATION_SEED, help=f"seeds the goals (default {EVALUATION_SEED})")
+    render_cmd.add_argument("checkpoint", **checkpoint)
+    render_cmd.add_argument("--out", type=_file_ending(".gif"), required=True, metavar="FILE.gif",
+                            help="the GIF file to write (required)")
+    render_cmd.add_argument("--steps", type=_positive_int, default=250, metavar="N",
+                            help=f"steps to record, at {STEPS_PER_SECOND:g} a second (default: %(default)s, 20 s)")
+    render_cmd.add_argument("--every", type=_positive_int, default=5, metavar="N",
+                            help="keep every N-th step as a frame of the GIF (default: %(default)s)")
+    render_cmd.add_argument("--seed", **seed)
+    render_cmd.add_argument("--quiet", **quiet)
     render_cmd.set_defaults(run=_cmd_render)
+
+
+def _add_other_commands(commands) -> None:
+    """`baselines`, `bench` and `exercises`."""
     baselines = commands.add_parser("baselines", help="score the random and the scripted policy")
-    baselines.add_argument("--episodes", type=_positive_int, default=1, help="episodes per policy (default 1)")
-    baselines.add_argument("--arms", type=_positive_int, default=NUM_ARMS)
-    baselines.add_argument("--seed", type=int, default=0, help="seeds the goals and the random policy (default 0)")
-    baselines.add_argument("--json", action="store_true", help="print one JSON object")
+    baselines.add_argument("--episodes", type=_positive_int, default=5, metavar="N", help="episodes per policy (default: %(default)s)")
+    baselines.add_argument("--arms", type=_positive_int, default=NUM_ARMS, metavar="N",
+                           help="arms to score them on (default: %(default)s)")
+    baselines.add_argument("--seed", type=_seed, default=0, metavar="S",
+                           help="seeds the goals and the random policy (default: %(default)s)")
+    baselines.add_argument("--json", action="store_true", help="print one JSON object (default: lines of text)")
+    baselines.add_argument("--quiet", action="store_true", help="no progress bar (default: one on stderr)")
     baselines.set_defaults(run=_cmd_baselines)
     bench = commands.add_parser("bench", help="measure the environment, the learner, training's time split, and scaling")
-    bench.add_argument("--arms", type=_positive_int, default=NUM_ARMS, help="arms in the environment's timing (default 20)")
-    bench.add_argument("--steps", type=_positive_int, default=MAX_STEPS,
-                       help="environment steps per timed run (default 1000)")
-    bench.add_argument("--repeats", type=_positive_int, default=5,
-                       help="timed runs of the environment and the learner; the best and the median ratio count (default 5)")
-    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--arms", type=_positive_int, default=NUM_ARMS, metavar="N",
+                       help="arms in the environment's timing (default: %(default)s)")
+    bench.add_argument("--steps", type=_positive_int, default=MAX_STEPS, metavar="N",
+                       help="environment steps per timed run (default: %(default)s)")
+    bench.add_argument("--repeats", type=_positive_int, default=5, metavar="N", help="timed runs of the environment and the"
+                       " learner; the best and the median ratio count (default: %(default)s)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object (default: tables of text)")
     bench.add_argument("--scaling", type=_positive_int, nargs="+", default=list(SCALING_ARMS), metavar="ARMS",
-                       help=f"arm counts for the scaling table (default {' '.join(map(str, SCALING_ARMS))})")
-    bench.add_argument("--plot", help="save the scaling plot to this PNG file")
+                       help=f"arm counts for the scaling table (default: {' '.join(map(str, SCALING_ARMS))})")
+    bench.add_argument("--plot", type=_file_ending(".png"), metavar="FILE.png",
+                       help="save the scaling plot to this PNG file (default: no plot)")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar (default: one on stderr, a step per part)")
     bench.set_defaults(run=_cmd_bench)
     exercises = commands.add_parser("exercises", help="write the notebooks with their solutions taken out, to do yourself")
-    exercises.add_argument("--out", default="exercises", help="the folder to write them to (default: exercises)")
+    exercises.add_argument("--out", default="exercises", metavar="DIR", help="the folder to write them to (default: %(default)s)")
     exercises.set_defaults(run=_cmd_exercises)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="reacher_lib.py", description=__doc__.splitlines()[0],
+                                     epilog="`python reacher_lib.py COMMAND --help` lists the command's options,"
+                                     " each with its default")
+    commands = parser.add_subparsers(dest="command", required=True)
+    _add_train_command(commands)
+    _add_agent_commands(commands)
+    _add_other_commands(commands)
     return parser
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     args.argv = argv
-    if args.command == "train":
+    if args.command == "train":  # what needs all of train's options at once, said with train's usage
         if args.resume and (args.set or args.arms or args.seed is not None):
-            parser.error("train --resume continues the run with its own DDPGConfig, arms and seed: drop --set, --arms"
-                         " and --seed")
+            args.command_parser.error("--resume continues the run with its own DDPGConfig, arms and seed: drop"
+                                      " --set, --arms and --seed")
         settings = ONE_ARM_SETTINGS if args.arms == 1 else {}
         try:
             args.config = DDPGConfig(**{**settings, **dict(args.set)})
         except (ValueError, TypeError) as exc:
-            parser.error(f"train --set: {exc}")
+            args.command_parser.error(f"--set: {exc}")
     args.run(args)
 
 

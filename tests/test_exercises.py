@@ -431,7 +431,7 @@ def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
             blanks += text.count("raise NotImplementedError('not written yet") + text.count('raise NotImplementedError("not written yet')
             # the solutions put back give the shipped notebook, which the suite runs under nbval
             assert rl.blank_solutions(answer).replace('sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
-                                                      f"sys.path.insert(0, {str(root)!r})  # where reacher_lib.py lives") == text
+                                                      rl.LEARNER_IMPORT) == text
         assert blanks >= 1, name
         # run from anywhere, every blank stops its exercise with "not written yet", and nothing else fails
         notebook = nbformat.read(tmp_path / name, as_version=4)

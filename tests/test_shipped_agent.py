@@ -86,6 +86,10 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert rows[0].startswith("episode,score,window_mean,arm_0") and len(rows) == 3
     assert summary["resumed"] is False and summary["window"] == 100 and summary["peak_memory_mib"] > 100
     assert summary["overlap"] is True  # the default: the arms step in a worker process
+    assert summary["max_episodes"] == 2  # what --resume goes on with
+    assert done.stdout.splitlines()[-2:] == [  # how to score and watch what it wrote
+        f"score your agent without noise: python reacher_lib.py evaluate {tmp_path / 'agent.pt'}",
+        f"watch it: python reacher_lib.py render {tmp_path / 'agent.pt'} --out {tmp_path / 'arms.gif'}"]
     # --resume DIR goes on from DIR/checkpoint.pt, with the run's own configuration; here in one process
     done = run_cli("train", "--resume", str(tmp_path), "--max-episodes", "3", "--quiet", "--threads", "1",
                    "--no-overlap", timeout=900)
