@@ -2361,7 +2361,8 @@ class CheckFailed(AssertionError):
         frames = [] if cause is None else [frame for frame in traceback.extract_tb(cause.__traceback__)
                                            if os.path.abspath(frame.filename) != os.path.abspath(__file__)]
         header = ["Traceback (most recent call last; the checker's frames left out):"] if frames else []
-        return [*header, *(entry.rstrip("\n") for entry in traceback.format_list(frames)), f"{type(self).__name__}: {self}"]
+        entries = [entry.rstrip("\n") for entry in traceback.format_list(frames)]
+        return [*header, *entries, f"{type(self).__name__}: {self}"]
 
 
 def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
@@ -3028,7 +3029,8 @@ def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLV
         ax.plot(episodes[:full + 1], means[:full + 1], color="tab:orange", lw=1, ls="--",
                 label=f"mean so far (fewer than {history.window} episodes)")
     if len(means) > full:
-        ax.plot(episodes[full:], means[full:], color="tab:orange", lw=2, label=f"mean of the last {history.window} episodes")
+        ax.plot(episodes[full:], means[full:], color="tab:orange", lw=2,
+                label=f"mean of the last {history.window} episodes")
     ax.axhline(threshold, color="green", ls="--", label=f"solved: +{threshold:g}")
     if history.solved_at:
         ax.axvline(history.solved_at, color="grey", ls=":", label=f"solved at episode {history.solved_at}")
@@ -3639,7 +3641,8 @@ SOLUTION_MARKERS = ("### BEGIN SOLUTION", "### END SOLUTION")
 MODULE_FOLDER = os.path.dirname(os.path.abspath(__file__))
 NOTEBOOKS = os.path.join(MODULE_FOLDER, "notebooks")
 #: How a shipped notebook imports the module, from one folder up; a learner's copy imports its own copy
-SHIPPED_IMPORT, LEARNER_IMPORT = 'sys.path.insert(0, "..")', 'sys.path.insert(0, ".")  # reacher_lib.py lives in this folder'
+SHIPPED_IMPORT = 'sys.path.insert(0, "..")'
+LEARNER_IMPORT = 'sys.path.insert(0, ".")  # reacher_lib.py lives in this folder'
 
 
 def blank_solutions(source: str) -> str:
@@ -4024,17 +4027,19 @@ def _arm_count(text: str) -> int:
 
 def _add_train_command(commands) -> None:
     train_cmd = commands.add_parser("train", help="train DDPG on the 20 arms until solved")
-    train_cmd.add_argument("--seed", type=_seed, metavar="S", help="seeds the networks, the noise, the replay and the goals"
-                           " (default: 0)")
-    train_cmd.add_argument("--max-episodes", type=_positive_int, metavar="N", help=f"stop here if not solved before"
-                           f" (default: {MAX_EPISODES}, one arm {ONE_ARM_MAX_EPISODES}; with --resume, the run's own)")
+    train_cmd.add_argument("--seed", type=_seed, metavar="S",
+                           help="seeds the networks, the noise, the replay and the goals (default: 0)")
+    train_cmd.add_argument("--max-episodes", type=_positive_int, metavar="N",
+                           help=f"stop here if not solved before (default: {MAX_EPISODES}, one arm"
+                           f" {ONE_ARM_MAX_EPISODES}; with --resume, the run's own)")
     one_arm = " ".join(f"--set {field}={value}" for field, value in ONE_ARM_SETTINGS.items())
-    train_cmd.add_argument("--arms", type=_arm_count, metavar="N", help=f"arms to train on, 1 to {MAX_TRAINING_ARMS}"
-                           f" (default: {NUM_ARMS}); the solve criterion is the same: 100 episodes of the mean over arms. One"
-                           f" arm learns with ONE_ARM_SETTINGS, as if given {one_arm} (the README's one-arm"
-                           " results); a --set of yours goes on top")
-    train_cmd.add_argument("--out", default="runs/train", metavar="DIR", help="folder for checkpoint.pt, agent.pt, scores.csv, "
-                           "scores.png and summary.json (default: %(default)s)")
+    train_cmd.add_argument("--arms", type=_arm_count, metavar="N",
+                           help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default: {NUM_ARMS}); the solve"
+                           " criterion is the same: 100 episodes of the mean over arms. One arm learns with"
+                           f" ONE_ARM_SETTINGS, as if given {one_arm} (the README's one-arm results); a --set of"
+                           " yours goes on top")
+    train_cmd.add_argument("--out", default="runs/train", metavar="DIR", help="folder for checkpoint.pt, agent.pt,"
+                           " scores.csv, scores.png and summary.json (default: %(default)s)")
     train_cmd.add_argument("--quiet", action="store_true", help="no progress bar (default: one on stderr)")
     train_cmd.add_argument("--set", type=_config_setting, action="append", default=[], metavar="FIELD=VALUE",
                            help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable;"
@@ -4045,7 +4050,8 @@ def _add_train_command(commands) -> None:
                            " agent learns; both are deterministic)")
     train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
                            " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig, arms,"
-                           " seed and --max-episodes; the replay buffer starts empty (checkpoints do not hold it) (default: a new run)")
+                           " seed and --max-episodes; the replay buffer starts empty (checkpoints do not hold it)"
+                           " (default: a new run)")
     train_cmd.set_defaults(run=_cmd_train, command_parser=train_cmd)
 
 
@@ -4053,7 +4059,8 @@ def _add_agent_commands(commands) -> None:
     """`evaluate` and `render`: what a trained agent does."""
     checkpoint = dict(nargs="?", default=SHIPPED_CHECKPOINT, help="a checkpoint from `train` (its agent.pt) or"
                       " `DDPGAgent.save` (default: the shipped agent, notebooks/trained_agent.pt)")
-    seed = dict(type=_seed, default=EVALUATION_SEED, metavar="S", help="seeds the episodes' goals (default: %(default)s)")
+    seed = dict(type=_seed, default=EVALUATION_SEED, metavar="S",
+                help="seeds the episodes' goals (default: %(default)s)")
     quiet = dict(action="store_true", help="no progress bar (default: one on stderr)")
     evaluate_cmd = commands.add_parser("evaluate", help="score a trained agent without exploration noise")
     evaluate_cmd.add_argument("checkpoint", **checkpoint)
@@ -4079,7 +4086,8 @@ def _add_agent_commands(commands) -> None:
 def _add_other_commands(commands) -> None:
     """`baselines`, `bench` and `exercises`."""
     baselines = commands.add_parser("baselines", help="score the random and the scripted policy")
-    baselines.add_argument("--episodes", type=_positive_int, default=5, metavar="N", help="episodes per policy (default: %(default)s)")
+    baselines.add_argument("--episodes", type=_positive_int, default=5, metavar="N",
+                           help="episodes per policy (default: %(default)s)")
     baselines.add_argument("--arms", type=_positive_int, default=NUM_ARMS, metavar="N",
                            help="arms to score them on (default: %(default)s)")
     baselines.add_argument("--seed", type=_seed, default=0, metavar="S",
@@ -4092,17 +4100,19 @@ def _add_other_commands(commands) -> None:
                        help="arms in the environment's timing (default: %(default)s)")
     bench.add_argument("--steps", type=_positive_int, default=MAX_STEPS, metavar="N",
                        help="environment steps per timed run (default: %(default)s)")
-    bench.add_argument("--repeats", type=_positive_int, default=5, metavar="N", help="timed runs of the environment and the"
-                       " learner; the best and the median ratio count (default: %(default)s)")
+    bench.add_argument("--repeats", type=_positive_int, default=5, metavar="N", help="timed runs of the"
+                       " environment and the learner; the best and the median ratio count (default: %(default)s)")
     bench.add_argument("--json", action="store_true", help="print one JSON object (default: tables of text)")
     bench.add_argument("--scaling", type=_positive_int, nargs="+", default=list(SCALING_ARMS), metavar="ARMS",
                        help=f"arm counts for the scaling table (default: {' '.join(map(str, SCALING_ARMS))})")
     bench.add_argument("--plot", type=_file_ending(".png"), metavar="FILE.png",
                        help="save the scaling plot to this PNG file (default: no plot)")
-    bench.add_argument("--quiet", action="store_true", help="no progress bar (default: one on stderr, a step per part)")
+    bench.add_argument("--quiet", action="store_true",
+                       help="no progress bar (default: one on stderr, a step per part)")
     bench.set_defaults(run=_cmd_bench)
     exercises = commands.add_parser("exercises", help="write the notebooks with their solutions taken out, to do yourself")
-    exercises.add_argument("--out", default="exercises", metavar="DIR", help="the folder to write them to (default: %(default)s)")
+    exercises.add_argument("--out", default="exercises", metavar="DIR",
+                           help="the folder to write them to (default: %(default)s)")
     exercises.set_defaults(run=_cmd_exercises)
 
 
