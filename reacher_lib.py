@@ -2530,6 +2530,33 @@ def check_ou_step(ou_step: Callable) -> None:
                                 ("drawing from rng", from_rng)])
 
 
+def _n_step_target(r: torch.Tensor, done: torch.Tensor, q: torch.Tensor, gamma, discount_rewards: bool = True,
+                   stop_rewards: bool = True, stop_bootstrap: bool = True, bootstrap=None,
+                   terminal_reward: bool = True) -> torch.Tensor:
+    """`check_td_target`'s reference, the n-step target written out; each keyword, set the other
+    way, is one classic mistake (`_TD_TARGET_MISTAKES`)."""
+    alive, y = torch.ones(len(q)), torch.zeros(len(q))
+    for k in range(r.shape[1]):
+        still = alive * (1.0 - done[:, k])
+        y = y + ((alive if terminal_reward else still) if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
+        alive = still
+    return y + (alive if stop_bootstrap else 1.0) * (gamma ** r.shape[1] if bootstrap is None else bootstrap) * q
+
+
+#: Each mistaken target, as `_n_step_target`'s keywords ("gamma": the bootstrap discounted once), and its message.
+_TD_TARGET_MISTAKES = [
+    (dict(stop_bootstrap=False), "a window that reaches a terminal state must not bootstrap: multiply"
+                                 " gamma^n next_q by 1 only if no step of it was terminal"),
+    (dict(stop_rewards=False), "rewards after an episode's terminal step belong to the next episode:"
+                               " stop adding rewards after the first terminal step"),
+    (dict(discount_rewards=False), "reward k of the window is worth gamma^k r_k: discount each reward"),
+    (dict(terminal_reward=False), "the reward of the step that ends the episode still counts: add r_k, then stop"
+                                  " (with n = 1, y = r + gamma (1 - terminated) next_q, not (1 - terminated)"
+                                  " (r + gamma next_q))"),
+    ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
+]
+
+
 def check_td_target(fn: Callable) -> None:
     """Check a learner's n-step TD target `fn(rewards, next_q, terminated, gamma) -> y`, in
     `td_target`'s order.
@@ -2543,27 +2570,6 @@ def check_td_target(fn: Callable) -> None:
     of the library cannot change what a learner is graded against. Raises AssertionError saying
     what is wrong.
     """
-    def target(r, done, q, gamma, discount_rewards=True, stop_rewards=True, stop_bootstrap=True, bootstrap=None,
-               terminal_reward=True):
-        alive, y = torch.ones(len(q)), torch.zeros(len(q))
-        for k in range(r.shape[1]):
-            still = alive * (1.0 - done[:, k])
-            y = y + ((alive if terminal_reward else still) if stop_rewards else 1.0) * (gamma**k if discount_rewards else 1.0) * r[:, k]
-            alive = still
-        return y + (alive if stop_bootstrap else 1.0) * (gamma ** r.shape[1] if bootstrap is None else bootstrap) * q
-
-    mistakes = [
-        (dict(stop_bootstrap=False), "a window that reaches a terminal state must not bootstrap: multiply"
-                                     " gamma^n next_q by 1 only if no step of it was terminal"),
-        (dict(stop_rewards=False), "rewards after an episode's terminal step belong to the next episode:"
-                                   " stop adding rewards after the first terminal step"),
-        (dict(discount_rewards=False), "reward k of the window is worth gamma^k r_k: discount each reward"),
-        (dict(terminal_reward=False), "the reward of the step that ends the episode still counts: add r_k, then stop"
-                                      " (with n = 1, y = r + gamma (1 - terminated) next_q, not (1 - terminated)"
-                                      " (r + gamma next_q))"),
-        ("gamma", "the value n steps on is discounted n times: gamma ** n, not gamma"),
-    ]
-
     per_row = ("a (B,) gamma is one discount per row: for column k of the window it multiplies rewards[:, k]"
                " row by row as gamma ** k; gamma ** torch.arange(n) of a (B,) gamma broadcasts against the"
                " wrong axis (write gamma[:, None] ** torch.arange(n) for a (B, n) table, or loop over k)")
@@ -2584,7 +2590,7 @@ def check_td_target(fn: Callable) -> None:
         def check() -> str | None:
             rewards, terminated = torch.tensor(r), torch.tensor(done)
             q = torch.tensor([10.0, -4.0, 3.0, 1.0])
-            want, hint = target(rewards, terminated, q, gamma), f". {per_row}" if torch.is_tensor(gamma) else ""
+            want, hint = _n_step_target(rewards, terminated, q, gamma), f". {per_row}" if torch.is_tensor(gamma) else ""
             got, error = call(rewards, q, terminated, gamma)
             if not right(got, want) and right(call(rewards, terminated, q, gamma)[0], want):
                 return (f"{meaning}: the arguments come in td_target's order, (rewards, next_q, terminated, gamma):"
@@ -2597,9 +2603,9 @@ def check_td_target(fn: Callable) -> None:
                 return f"{meaning}: y should have shape (4,), one target per transition, got {tuple(got.shape)}{hint}"
             if right(got, want):
                 return None
-            for change, message in mistakes:
+            for change, message in _TD_TARGET_MISTAKES:
                 change = dict(bootstrap=gamma) if change == "gamma" else change
-                if right(got, target(rewards, terminated, q, gamma, **change)):
+                if right(got, _n_step_target(rewards, terminated, q, gamma, **change)):
                     return f"{meaning}: {message}"
             return f"{meaning}: expected {want.numpy().round(4).tolist()}, got {got.detach().numpy().round(4).tolist()}{hint}"
         return check
