@@ -3029,8 +3029,8 @@ def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLV
         ax.plot(episodes[:full + 1], means[:full + 1], color="tab:orange", lw=1, ls="--",
                 label=f"mean so far (fewer than {history.window} episodes)")
     if len(means) > full:
-        ax.plot(episodes[full:], means[full:], color="tab:orange", lw=2,
-                label=f"mean of the last {history.window} episodes")
+        ax.plot(episodes[full:], means[full:], color="tab:orange", lw=2, marker="o", markevery=[0], ms=5,
+                label=f"mean of the last {history.window} episodes")  # the dot: the first full window
     ax.axhline(threshold, color="green", ls="--", label=f"solved: +{threshold:g}")
     if history.solved_at:
         ax.axvline(history.solved_at, color="grey", ls=":", label=f"solved at episode {history.solved_at}")
