@@ -1465,7 +1465,7 @@ class DDPGConfig:
     noise_theta: float = OU_THETA
     """Pull of the OU process back toward 0, per step, in (0, 1]."""
     noise_decay: float = 0.97
-    """Factor on noise_sigma per episode, in (0, 1]: sigma at episode e is noise_sigma * noise_decay**e."""
+    """Factor on noise_sigma per episode, in (0, 1]: sigma in episode e (from 1) is noise_sigma * noise_decay**(e - 1)."""
     noise_sigma_min: float = 0.05
     """Floor under the decayed noise scale."""
     n_step: int = 3
@@ -1526,14 +1526,17 @@ class DDPGConfig:
             _check_choice(getattr(self, field), f"DDPGConfig.{field}", (False, True))
 
     def noise_scale(self, episode: int) -> float:
-        """The noise's sigma in episode `episode` (counted from 0): decayed, down to its floor."""
-        return max(self.noise_sigma_min, self.noise_sigma * self.noise_decay**episode)
+        """The noise's sigma in episode `episode` (counted from 1, as the scores are): noise_sigma *
+        noise_decay ** (episode - 1), down to its floor."""
+        return max(self.noise_sigma_min, self.noise_sigma * self.noise_decay ** (episode - 1))
 
     def learning_interval(self, episode: int) -> int:
-        """Environment steps between learning phases in episode `episode` (counted from 0)."""
+        """Environment steps between learning phases in episode `episode` (counted from 1): learn_every
+        in the first learn_slowdown episodes, then twice as many steps every learn_slowdown episodes."""
         if self.learn_slowdown is None:
             return self.learn_every
-        return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2 ** (episode // self.learn_slowdown)))
+        doublings = (episode - 1) // self.learn_slowdown
+        return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2**doublings))
 
 
 #: The best of the settings measured for one arm, which `train --arms 1` uses: one arm learns per
@@ -1603,17 +1606,17 @@ class DDPGAgent:
         self.steps = 0  # environment steps seen by `step`
         self.updates = 0  # learning updates done
         self.episodes = 0  # calls of `reset`
-        self.learning_interval = c.learning_interval(0)  # steps between learning phases, this episode
+        self.learning_interval = c.learning_interval(1)  # steps between learning phases, this episode
         self.learn_seconds = 0.0  # time spent learning in `step`: a hook for timing
         self._last_actor_loss = 0.0
 
     def reset(self) -> None:
         """Start an episode: set this episode's noise scale and learning interval, restart the noise."""
+        self.episodes += 1
         self.noise.sigma = self.config.noise_scale(self.episodes)
         self.learning_interval = self.config.learning_interval(self.episodes)
         self.noise.reset()
         self.n_step_returns.reset()
-        self.episodes += 1
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise (uniform
@@ -1757,7 +1760,7 @@ class DDPGAgent:
         if hasattr(self.noise, "state") and state["noise_state"].shape == self.noise.state.shape:
             self.noise.state = state["noise_state"].numpy().copy()
         self.steps, self.updates, self.episodes = (int(v) for v in state["counters"])
-        self.learning_interval = self.config.learning_interval(max(0, self.episodes - 1))
+        self.learning_interval = self.config.learning_interval(max(1, self.episodes))
 
     @classmethod
     def _check_format(cls, state: dict) -> None:
@@ -3594,7 +3597,7 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
                 "physics_share": seconds["physics"] / total if total else 0.0, "updates": updates}
 
     episodes = SOLVE_WINDOW  # the fewest that can solve
-    slowest = max(range(episodes), key=lambda e: (config.learning_interval(e), -e))  # the first with the fewest updates
+    slowest = max(range(1, episodes + 1), key=lambda e: (config.learning_interval(e), -e))  # the first with the fewest updates
     with ReacherEnv(NUM_ARMS, seed=seed, max_steps=max_steps) as env:
         agent = DDPGAgent.for_env(env, config, seed=seed)
         warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
@@ -3609,7 +3612,8 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
     # the warm-up, then per episode the late one's cost without learning, plus its updates
     per_update = early["learn_seconds"] / max(early["updates"], 1)
     base = late["episode_seconds"] - late["learn_seconds"]
-    updates = [env.max_steps // config.learning_interval(e) * config.learn_times for e in range(warmup_episodes, episodes)]
+    updates = [env.max_steps // config.learning_interval(e) * config.learn_times
+               for e in range(warmup_episodes + 1, episodes + 1)]
     seconds = warmup["episode_seconds"] * warmup_episodes + base * len(updates) + per_update * sum(updates)
     physics = warmup["physics_seconds"] * warmup_episodes + late["physics_seconds"] * len(updates)
     scale = MAX_STEPS / max_steps
@@ -3649,7 +3653,7 @@ def benchmark_loops(config: DDPGConfig | None = None, seed: int = 0, max_steps: 
     config = DDPGConfig() if config is None else config
     with ReacherEnv(NUM_ARMS, seed=seed, max_steps=max_steps) as env:
         warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
-        schedule = [config.learning_interval(e) for e in range(warmup_episodes, SOLVE_WINDOW)]
+        schedule = [config.learning_interval(e) for e in range(warmup_episodes + 1, SOLVE_WINDOW + 1)]
         cases = {"warm-up": dataclasses.replace(config, warmup_steps=env.max_steps + 1)}
         for interval in sorted(set(schedule)):
             cases[f"learn every {interval}"] = dataclasses.replace(config, learn_every=interval, learn_slowdown=None,
@@ -3769,7 +3773,7 @@ def _import_from_here(source: str) -> str:
 def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEBOOKS) -> list[str]:
     """Write the learner's folder `out`, which runs wherever it is moved, zipped or handed out:
     every notebook of `notebooks`, importing a copy of this reacher_lib.py that lies beside them (with
-    requirements.txt, if it lies beside this one); in those that hold solutions the solutions are
+    requirements.txt and the README, if they lie beside this one); in those that hold solutions the solutions are
     blanked (`blank_solutions`) and the outputs cleared, the others keep their outputs to read; and
     the pictures and data the notebooks open (the shipped agent, the GIF, the recorded runs), so
     that every link between them works. Returns the paths of the notebooks with exercises."""
@@ -3804,9 +3808,9 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
         if exercises:
             written.append(path)
     shutil.copyfile(os.path.abspath(__file__), os.path.join(out, "reacher_lib.py"))  # the name the notebooks import
-    requirements = os.path.join(MODULE_FOLDER, "requirements.txt")
-    if os.path.isfile(requirements):
-        shutil.copy2(requirements, out)
+    for beside in ("requirements.txt", "README.md"):  # what to install, and the guide the notebooks quote
+        if os.path.isfile(os.path.join(MODULE_FOLDER, beside)):
+            shutil.copy2(os.path.join(MODULE_FOLDER, beside), out)
     return written
 
 
