@@ -2598,8 +2598,8 @@ def check_td_target(fn: Callable) -> None:
             if not right(got, want) and right(call(rewards, terminated, q, gamma)[0], want):
                 return (f"{meaning}: the arguments come in td_target's order, (rewards, next_q, terminated, gamma):"
                         " yours reads the second as terminated and the third as next_q")
-            if error is not None:
-                return f"{meaning}: it raised {type(error).__name__}: {error}{hint}"
+            if error is not None:  # shown with the learner's own frames, as `_exercise` shows a crash
+                raise CheckFailed(f"check_td_target: {meaning}: it raised {type(error).__name__}: {error}{hint}") from error
             if not torch.is_tensor(got):
                 return f"{meaning}: return y as a torch tensor of shape (4,), got {type(got).__name__}"
             if tuple(got.shape) != (4,):
@@ -3617,7 +3617,7 @@ def benchmark_training(config: DDPGConfig | None = None, seed: int = 0, max_step
     seconds = warmup["episode_seconds"] * warmup_episodes + base * len(updates) + per_update * sum(updates)
     physics = warmup["physics_seconds"] * warmup_episodes + late["physics_seconds"] * len(updates)
     scale = MAX_STEPS / max_steps
-    return {"warmup": warmup, "early": early, "late": late, "late_episode": slowest + 1,
+    return {"warmup": warmup, "early": early, "late": late, "late_episode": slowest,
             "updates_for_100_episodes": sum(updates), "minutes_for_100_episodes": scale * seconds / 60,
             "physics_share_for_100_episodes": physics / seconds}
 
