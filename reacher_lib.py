@@ -4051,6 +4051,108 @@ def _cmd_bench(args: argparse.Namespace) -> None:
         print(f"plot: {args.plot}")
 
 
+# -- the recorded runs that the notebooks read, made again by the commands they hold ---------------
+
+#: The recorded run whose agent is the shipped one, notebooks/trained_agent.pt.
+SHIPPED_RUN = os.path.join("default_runs", "seed0")
+
+
+def recorded_runs(notebooks: str = NOTEBOOKS) -> list[str]:
+    """The recorded runs under `notebooks`, as folders relative to it: each holds a summary.json
+    whose "command" made it."""
+    return sorted(os.path.relpath(here, notebooks) for here, _, files in os.walk(notebooks) if "summary.json" in files)
+
+
+def _recorded_command(folder: str) -> list[str]:
+    """The `train` command that `folder`'s summary.json holds, as the words after `reacher_lib.py`
+    (with --quiet: a progress bar changes nothing a run computes)."""
+    with open(os.path.join(folder, "summary.json")) as f:
+        words = shlex.split(json.load(f).get("command", ""))
+    if words[:3] != ["python", "reacher_lib.py", "train"]:
+        raise ValueError(f"{folder}/summary.json: expected a command `python reacher_lib.py train ...`, got {' '.join(words)!r}")
+    return words[2:] if "--quiet" in words else [*words[2:], "--quiet"]
+
+
+def _output_folder(words: list[str]) -> str:
+    """Where the `train` command `words` writes its run: its --out, or train's default."""
+    for i, word in enumerate(words):
+        if word == "--out" and i + 1 < len(words):
+            return words[i + 1]
+        if word.startswith("--out="):
+            return word[len("--out="):]
+    return "runs/train"
+
+
+def record_runs(runs: list[str], jobs: int = 2, notebooks: str = NOTEBOOKS, root: str = MODULE_FOLDER,
+                say: Callable[[str], None] = print) -> list[str]:
+    """Make the recorded runs `runs` (folders relative to `notebooks`) again, each by the command its
+    summary.json holds, run from `root` (where reacher_lib.py lies), `jobs` at a time; copy each
+    run's scores.csv and summary.json over the recorded ones, and its agent.pt where the folder
+    kept one (and over trained_agent.pt for SHIPPED_RUN). A run that fails stops no other: its
+    folder keeps its recorded files, and RuntimeError names it at the end. Returns the runs made."""
+    commands = {run: _recorded_command(os.path.join(notebooks, run)) for run in runs}
+    pending, running, made, failed = list(runs), {}, [], []
+    while pending or running:
+        while pending and len(running) < jobs:
+            run = pending.pop(0)
+            out = os.path.join(root, _output_folder(commands[run]))
+            os.makedirs(out, exist_ok=True)
+            log = open(os.path.join(out, "record.log"), "w")
+            running[run] = (subprocess.Popen([sys.executable, "reacher_lib.py", *commands[run]], cwd=root,
+                                             stdout=log, stderr=subprocess.STDOUT), log, out, time.perf_counter())
+            say(f"record: {run}: {_command(*commands[run])}")
+        time.sleep(0.2)
+        for run, (process, log, out, start) in list(running.items()):
+            if process.poll() is None:
+                continue
+            log.close()
+            del running[run]
+            if process.returncode != 0:
+                failed.append(run)
+                say(f"record: {run} failed (exit {process.returncode}); its output: {os.path.join(out, 'record.log')}")
+                continue
+            _copy_recorded_run(out, notebooks, run)
+            made.append(run)
+            with open(os.path.join(out, "summary.json")) as f:
+                solved = json.load(f)["solved_at"]
+            say(f"record: {run} made again in {(time.perf_counter() - start) / 60:.1f} minutes:"
+                f" {'solved at ' + str(solved) if solved else 'not solved'}")
+    if failed:
+        raise RuntimeError(f"these runs failed and kept their recorded files: {', '.join(failed)}")
+    return made
+
+
+def _copy_recorded_run(out: str, notebooks: str, run: str) -> None:
+    """A run's files from `out` into its recorded folder `run` under `notebooks`: scores.csv and
+    summary.json, agent.pt where the folder kept one, and for SHIPPED_RUN the shipped agent."""
+    folder = os.path.join(notebooks, run)
+    names = ["scores.csv", "summary.json"] + (["agent.pt"] if os.path.isfile(os.path.join(folder, "agent.pt")) else [])
+    for name in names:
+        shutil.copy2(os.path.join(out, name), os.path.join(folder, name))
+    if run == SHIPPED_RUN:
+        shutil.copy2(os.path.join(out, "agent.pt"), os.path.join(notebooks, "trained_agent.pt"))
+
+
+def _cmd_record(args: argparse.Namespace) -> None:
+    every = recorded_runs()
+    if args.list:
+        for run in every:
+            print(f"{run}: {_command(*_recorded_command(os.path.join(NOTEBOOKS, run)))}")
+        return
+    def under(run: str, name: str) -> bool:  # the run `name`, or one of the group `name`
+        return os.path.join(run, "").startswith(os.path.join(os.path.normpath(name), ""))
+
+    chosen = [run for run in every if not args.runs or any(under(run, name) for name in args.runs)]
+    unknown = [name for name in args.runs if not any(under(run, name) for run in every)]
+    if unknown:
+        args.command_parser.error(f"no recorded run under notebooks/ is {', '.join(unknown)}: see `record --list`")
+    try:
+        made = record_runs(chosen, jobs=args.jobs)
+    except RuntimeError as exc:
+        sys.exit(f"reacher_lib.py: record: {exc}")
+    print(f"record: made {len(made)} run(s) again: {', '.join(made)}")
+
+
 def _cmd_exercises(args: argparse.Namespace) -> None:
     if not os.path.isdir(NOTEBOOKS):
         sys.exit(f"reacher_lib.py: exercises: no notebooks/ beside {os.path.abspath(__file__)}: write the exercises"
@@ -4205,6 +4307,15 @@ def _add_other_commands(commands) -> None:
     exercises.add_argument("--out", default="exercises", metavar="DIR",
                            help="the folder to write them to (default: %(default)s)")
     exercises.set_defaults(run=_cmd_exercises)
+    record = commands.add_parser("record", help="make the notebooks' recorded runs again, each by the command its"
+                                 " summary.json holds (for teachers and maintainers)")
+    record.add_argument("runs", nargs="*", metavar="RUN", help="run folders under notebooks/, or a group of them such"
+                        " as failure_modes or default_runs (default: every recorded run)")
+    record.add_argument("--jobs", type=_positive_int, default=2, metavar="N",
+                        help="runs at a time (default: %(default)s, for 2 cores and commands of one torch thread)")
+    record.add_argument("--list", action="store_true", help="list the recorded runs and their commands and make none"
+                        " (default: make them)")
+    record.set_defaults(run=_cmd_record, command_parser=record)
 
 
 def build_parser() -> argparse.ArgumentParser:
