@@ -3568,9 +3568,17 @@ def _timed_steps(env: ReacherEnv, agent: DDPGAgent, steps: int) -> dict[str, flo
     return seconds
 
 
-def benchmark_learner(config: DDPGConfig | None = None, updates: int = 300, repeats: int = 3) -> dict:
-    """Learning updates per second and the time of one `act` for 20 arms, at `config` (the default)."""
-    config = dataclasses.replace(DDPGConfig() if config is None else config, warmup_steps=0)  # act uses the actor
+def benchmark_learner(config: DDPGConfig | None = None, updates: int = 300, repeats: int = 3,
+                      threads: int | None = None) -> dict:
+    """Learning updates per second and the time of one `act` for 20 arms, at `config` (the default),
+    with `threads` torch threads (torch's setting if None)."""
+    with _torch_threads(threads or torch.get_num_threads()):
+        return _timed_learner(dataclasses.replace(DDPGConfig() if config is None else config, warmup_steps=0),
+                              updates, repeats)
+
+
+def _timed_learner(config: DDPGConfig, updates: int, repeats: int) -> dict:
+    """`benchmark_learner`'s measurements (warmup_steps 0: `act` uses the actor)."""
     rng, n, obs_size, action_size = np.random.default_rng(0), NUM_ARMS, ReacherEnv.observation_size, ReacherEnv.action_size
     agent = DDPGAgent(obs_size, action_size, n, config, seed=0, obs_scale=OBSERVATION_SCALE)
     for _ in range(max(1, config.batch_size // n + 1)):
@@ -3980,77 +3988,6 @@ def _cmd_baselines(args: argparse.Namespace) -> None:
         print(f"  {name:9s} mean score {row['mean_score']:6.2f}  (arms from {row['min_arm']:.2f} to {row['max_arm']:.2f})")
 
 
-def _run_benchmarks(args: argparse.Namespace) -> dict:
-    """`bench`'s five measurements, one after the other, with a bar that names the one running."""
-    parts = {"environment": lambda: benchmark_environment(args.arms, args.steps, args.repeats),
-             "learner": lambda: benchmark_learner(repeats=args.repeats),
-             "training": benchmark_training,
-             "loops": benchmark_loops,
-             "scaling": lambda: benchmark_scaling(tuple(args.scaling))}
-    result = {}
-    with _progress("bench", len(parts), "part", args.quiet) as bar:
-        for name, measure in parts.items():
-            bar.set_description(f"bench: {name}")
-            result[name] = measure()
-            bar.update()
-    return result
-
-
-def _print_bench(result: dict, repeats: int) -> None:
-    """What `bench` measured, as tables."""
-    env, learner, split = result["environment"], result["learner"], result["training"]
-    print(f"environment, {env['num_arms']} arms, best of {repeats} runs of {env['steps']} steps:")
-    print(f"  {env['env_steps_per_second']:8.0f} steps/s   {env['arm_steps_per_second']:8.0f} arm-steps/s"
-          f"   {env['episode_seconds']:.2f} s per 1000-step episode")
-    print(f"  bare PyBullet: {env['bare_physics_steps_per_second']:8.0f} physics steps/s;"
-          f" the environment takes {env['env_over_bare']:.2f}x the bare physics time")
-    print(f"  bare PyBullet reading every joint's state after each physics step (the speed cap's floor):"
-          f" {env['read_over_bare']:.2f}x")
-    print(f"learner, default DDPGConfig, {learner['torch_threads']} torch threads:")
-    print(f"  {learner['updates_per_second']:8.0f} updates/s ({learner['update_ms']:.2f} ms each, of which"
-          f" sampling the batch {learner['sample_ms']:.2f} ms);  act for 20 arms {learner['act_ms']:.3f} ms")
-    print("training, default DDPGConfig, seconds per episode:")
-    for name, label in (("warmup", "warm-up"), ("early", "first learning"), ("late", f"episode {split['late_episode']}")):
-        part = split[name]
-        print(f"  {label:15s} {part['episode_seconds']:5.2f} s: physics {part['physics_seconds']:.2f}"
-              f" ({100 * part['physics_share']:2.0f} %), act {part['act_seconds']:.2f}, store {part['store_seconds']:.2f},"
-              f" learn {part['learn_seconds']:.2f} ({part['updates']} updates)")
-    print(f"  100 episodes: {split['minutes_for_100_episodes']:.1f} min, {split['updates_for_100_episodes']:,} updates,"
-          f" physics {100 * split['physics_share_for_100_episodes']:.0f} % of the time")
-    loops = result["loops"]
-    threads = loops["torch_threads"]
-    print(f"the two training loops, default DDPGConfig, seconds per episode (torch threads: overlapped"
-          f" {threads['overlapped']}, sequential {threads['sequential']}):")
-    print("  episode              overlapped   sequential   ratio")
-    for row in loops["episodes"]:
-        print(f"  {row['episode']:18s}   {row['overlapped_seconds']:10.2f}   {row['sequential_seconds']:10.2f}"
-              f"   {row['ratio']:5.2f}")
-    print(f"  100 episodes: overlapped {loops['overlapped_minutes_for_100_episodes']:.1f} min (worker start"
-          f" {loops['worker_start_seconds']:.1f} s), sequential {loops['sequential_minutes_for_100_episodes']:.1f} min:"
-          f" {loops['ratio_for_100_episodes']:.2f}x")
-    print("scaling, seconds per 1000-step episode:")
-    print("   arms   environment   learner   arm-steps/s")
-    for row in result["scaling"]:
-        print(f"  {row['num_arms']:5d}   {row['env_episode_seconds']:11.2f}   {row['learner_episode_seconds']:7.2f}"
-              f"   {row['arm_steps_per_second']:11.0f}")
-
-
-def _cmd_bench(args: argparse.Namespace) -> None:
-    if args.plot:  # a path that takes no file is said now, not after the run
-        _make_writable_folder(os.path.dirname(os.path.abspath(args.plot)), "bench --plot")
-    result = _run_benchmarks(args)
-    if args.plot:
-        ax = plot_scaling(result["scaling"])
-        ax.set_title("reacher_lib bench: one episode's cost")
-        _save_figure(ax, args.plot)
-    if args.json:
-        print(json.dumps(result))
-        return
-    _print_bench(result, args.repeats)
-    if args.plot:
-        print(f"plot: {args.plot}")
-
-
 # -- the recorded runs that the notebooks read, made again by the commands they hold ---------------
 
 #: The recorded run whose agent is the shipped one, notebooks/trained_agent.pt.
@@ -4151,6 +4088,108 @@ def _cmd_record(args: argparse.Namespace) -> None:
     except RuntimeError as exc:
         sys.exit(f"reacher_lib.py: record: {exc}")
     print(f"record: made {len(made)} run(s) again: {', '.join(made)}")
+
+
+def _run_benchmarks(args: argparse.Namespace) -> dict:
+    """`bench`'s measurements, one after the other, with a bar that names the one running, and the
+    summary that the speed of a solve is judged by (`bench_summary`)."""
+    parts = {"environment": lambda: benchmark_environment(args.arms, args.steps, args.repeats),
+             "learner": lambda: benchmark_learner(repeats=args.repeats),
+             "learner_threads": lambda: {str(count): benchmark_learner(repeats=args.repeats, threads=count)
+                                         for count in (1, 2)},
+             "training": benchmark_training,
+             "loops": benchmark_loops,
+             "scaling": lambda: benchmark_scaling(tuple(args.scaling))}
+    result = {}
+    with _progress("bench", len(parts), "part", args.quiet) as bar:
+        for name, measure in parts.items():
+            bar.set_description(f"bench: {name}")
+            result[name] = measure()
+            bar.update()
+    return {"summary": bench_summary(result), **result}
+
+
+def bench_summary(result: dict, notebooks: str = NOTEBOOKS) -> dict:
+    """What the speed of a solve is judged by, from `bench`'s parts: the environment against bare
+    PyBullet (and the floor of reading the joints), the learner's updates a second on one and on two
+    torch threads, the updates a solve of the default (the median of the recorded default runs,
+    notebooks/default_runs, or None), and 100 episodes' projected minutes in each loop."""
+    recorded = []
+    for run in recorded_runs(notebooks) if os.path.isdir(notebooks) else []:
+        if run.startswith("default_runs" + os.sep):
+            with open(os.path.join(notebooks, run, "summary.json")) as f:
+                recorded.append(json.load(f)["updates"])
+    loops = result["loops"]
+    return {"env_over_bare": result["environment"]["env_over_bare"],
+            "read_over_bare": result["environment"]["read_over_bare"],
+            "updates_per_second": {f"{count} thread{'s' * (count != '1')}": learner["updates_per_second"]
+                                   for count, learner in result["learner_threads"].items()},
+            "updates_per_solve": float(np.median(recorded)) if recorded else None,
+            "minutes_for_100_episodes": {loop: loops[f"{loop}_minutes_for_100_episodes"]
+                                         for loop in ("overlapped", "sequential")}}
+
+
+def _print_bench(result: dict, repeats: int) -> None:
+    """What `bench` measured, as tables."""
+    env, learner, split = result["environment"], result["learner"], result["training"]
+    print(f"environment, {env['num_arms']} arms, best of {repeats} runs of {env['steps']} steps:")
+    print(f"  {env['env_steps_per_second']:8.0f} steps/s   {env['arm_steps_per_second']:8.0f} arm-steps/s"
+          f"   {env['episode_seconds']:.2f} s per 1000-step episode")
+    print(f"  bare PyBullet: {env['bare_physics_steps_per_second']:8.0f} physics steps/s;"
+          f" the environment takes {env['env_over_bare']:.2f}x the bare physics time")
+    print(f"  bare PyBullet reading every joint's state after each physics step (the speed cap's floor):"
+          f" {env['read_over_bare']:.2f}x")
+    print(f"learner, default DDPGConfig, {learner['torch_threads']} torch threads:")
+    print(f"  {learner['updates_per_second']:8.0f} updates/s ({learner['update_ms']:.2f} ms each, of which"
+          f" sampling the batch {learner['sample_ms']:.2f} ms);  act for 20 arms {learner['act_ms']:.3f} ms")
+    print("training, default DDPGConfig, seconds per episode:")
+    for name, label in (("warmup", "warm-up"), ("early", "first learning"), ("late", f"episode {split['late_episode']}")):
+        part = split[name]
+        print(f"  {label:15s} {part['episode_seconds']:5.2f} s: physics {part['physics_seconds']:.2f}"
+              f" ({100 * part['physics_share']:2.0f} %), act {part['act_seconds']:.2f}, store {part['store_seconds']:.2f},"
+              f" learn {part['learn_seconds']:.2f} ({part['updates']} updates)")
+    print(f"  100 episodes: {split['minutes_for_100_episodes']:.1f} min, {split['updates_for_100_episodes']:,} updates,"
+          f" physics {100 * split['physics_share_for_100_episodes']:.0f} % of the time")
+    loops = result["loops"]
+    threads = loops["torch_threads"]
+    print(f"the two training loops, default DDPGConfig, seconds per episode (torch threads: overlapped"
+          f" {threads['overlapped']}, sequential {threads['sequential']}):")
+    print("  episode              overlapped   sequential   ratio")
+    for row in loops["episodes"]:
+        print(f"  {row['episode']:18s}   {row['overlapped_seconds']:10.2f}   {row['sequential_seconds']:10.2f}"
+              f"   {row['ratio']:5.2f}")
+    print(f"  100 episodes: overlapped {loops['overlapped_minutes_for_100_episodes']:.1f} min (worker start"
+          f" {loops['worker_start_seconds']:.1f} s), sequential {loops['sequential_minutes_for_100_episodes']:.1f} min:"
+          f" {loops['ratio_for_100_episodes']:.2f}x")
+    print("scaling, seconds per 1000-step episode:")
+    print("   arms   environment   learner   arm-steps/s")
+    for row in result["scaling"]:
+        print(f"  {row['num_arms']:5d}   {row['env_episode_seconds']:11.2f}   {row['learner_episode_seconds']:7.2f}"
+              f"   {row['arm_steps_per_second']:11.0f}")
+    summary = result["summary"]
+    rates = ", ".join(f"{rate:.0f} on {threads}" for threads, rate in summary["updates_per_second"].items())
+    solve = summary["updates_per_solve"]
+    print(f"summary: the environment {summary['env_over_bare']:.2f}x bare PyBullet (reading the joints"
+          f" {summary['read_over_bare']:.2f}x); updates/s {rates};"
+          f" {'unknown' if solve is None else f'{solve:,.0f}'} updates a solve (the recorded default runs);"
+          f" 100 episodes {summary['minutes_for_100_episodes']['overlapped']:.1f} min overlapped,"
+          f" {summary['minutes_for_100_episodes']['sequential']:.1f} sequential")
+
+
+def _cmd_bench(args: argparse.Namespace) -> None:
+    if args.plot:  # a path that takes no file is said now, not after the run
+        _make_writable_folder(os.path.dirname(os.path.abspath(args.plot)), "bench --plot")
+    result = _run_benchmarks(args)
+    if args.plot:
+        ax = plot_scaling(result["scaling"])
+        ax.set_title("reacher_lib bench: one episode's cost")
+        _save_figure(ax, args.plot)
+    if args.json:
+        print(json.dumps(result))
+        return
+    _print_bench(result, args.repeats)
+    if args.plot:
+        print(f"plot: {args.plot}")
 
 
 def _cmd_exercises(args: argparse.Namespace) -> None:

@@ -77,17 +77,24 @@ def test_bench_checks_its_plot_path_before_it_measures_anything(tmp_path, monkey
     assert "reacher_lib.py: bench --plot: cannot write to" in stop.value.code
 
 
-def test_bench_names_each_part_on_stderr_as_it_runs(monkeypatch, capsys):
+def test_bench_names_each_part_on_stderr_as_it_runs_and_sums_them_up(monkeypatch, capsys):
     parts = []
-    for name in ("environment", "learner", "training", "loops", "scaling"):
-        monkeypatch.setattr(rl, f"benchmark_{name}", lambda *args, name=name, **kwargs: parts.append(name) or [])
+    measured = {"environment": {"env_over_bare": 2.5, "read_over_bare": 1.4}, "learner": {"updates_per_second": 200.0},
+                "training": {}, "loops": {"overlapped_minutes_for_100_episodes": 3.0,
+                                          "sequential_minutes_for_100_episodes": 4.0}, "scaling": []}
+    for name, value in measured.items():
+        monkeypatch.setattr(rl, f"benchmark_{name}", lambda *args, name=name, value=value, **kwargs: parts.append(name) or value)
     rl.main(["bench", "--json"])
     out, err = capsys.readouterr()
-    assert parts == ["environment", "learner", "training", "loops", "scaling"]
-    assert sorted(json.loads(out)) == sorted(parts)
-    for name in parts:
+    assert parts == ["environment", "learner", "learner", "learner", "training", "loops", "scaling"]  # 1 and 2 threads
+    result = json.loads(out)
+    assert sorted(result) == sorted([*measured, "learner_threads", "summary"])
+    assert result["summary"]["env_over_bare"] == 2.5 and result["summary"]["updates_per_second"] == {
+        "1 thread": 200.0, "2 threads": 200.0}
+    assert result["summary"]["updates_per_solve"] > 0  # the recorded default runs'
+    for name in [*measured, "learner_threads"]:
         assert f"bench: {name}" in err
-    assert "5/5" in err
+    assert "6/6" in err
     rl.main(["bench", "--json", "--quiet"])
     assert capsys.readouterr().err == ""
 

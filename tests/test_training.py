@@ -1,5 +1,6 @@
 """The solve criterion, the training loop, checkpoints, evaluation and pictures."""
 
+import json
 import os
 import signal
 import threading
@@ -355,6 +356,28 @@ def test_loops_benchmark_times_each_interval_both_ways_and_restores_torch_thread
     assert result["worker_start_seconds"] > 0 and result["ratio_for_100_episodes"] > 0
     assert torch.get_num_threads() == threads == result["torch_threads"]["sequential"]
     assert result["torch_threads"]["overlapped"] == rl.learner_threads(True) <= threads
+
+
+def test_learner_benchmark_runs_on_the_threads_asked_for_and_gives_them_back():
+    config = rl.DDPGConfig(batch_size=16, actor_hidden=(16, 16), critic_hidden=(16, 16))
+    threads = torch.get_num_threads()
+    one = rl.benchmark_learner(config, updates=5, repeats=1, threads=1)
+    assert one["torch_threads"] == 1 and one["updates_per_second"] > 0
+    assert torch.get_num_threads() == threads
+
+
+def test_bench_summary_takes_the_figures_a_solve_is_judged_by_and_the_recorded_updates(tmp_path):
+    result = {"environment": {"env_over_bare": 3.5, "read_over_bare": 1.4},
+              "learner_threads": {"1": {"updates_per_second": 150.0}, "2": {"updates_per_second": 240.0}},
+              "loops": {"overlapped_minutes_for_100_episodes": 4.0, "sequential_minutes_for_100_episodes": 5.0}}
+    for seed, updates in enumerate((53_000, 52_000, 54_000)):
+        folder = tmp_path / "default_runs" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        (folder / "summary.json").write_text(json.dumps({"updates": updates, "command": "python reacher_lib.py train"}))
+    assert rl.bench_summary(result, notebooks=str(tmp_path)) == {
+        "env_over_bare": 3.5, "read_over_bare": 1.4, "updates_per_second": {"1 thread": 150.0, "2 threads": 240.0},
+        "updates_per_solve": 53_000.0, "minutes_for_100_episodes": {"overlapped": 4.0, "sequential": 5.0}}
+    assert rl.bench_summary(result, notebooks=str(tmp_path / "none"))["updates_per_solve"] is None
 
 
 def test_scaling_benchmark_has_a_row_per_arm_count_and_plots():
