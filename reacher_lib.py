@@ -4027,36 +4027,59 @@ def record_runs(runs: list[str], jobs: int = 2, notebooks: str = NOTEBOOKS, root
     run's scores.csv and summary.json over the recorded ones, and its agent.pt where the folder
     kept one (and over trained_agent.pt for SHIPPED_RUN). A run that fails stops no other: its
     folder keeps its recorded files, and RuntimeError names it at the end. Returns the runs made."""
-    commands = {run: _recorded_command(os.path.join(notebooks, run)) for run in runs}
-    pending, running, made, failed = list(runs), {}, [], []
-    while pending or running:
-        while pending and len(running) < jobs:
-            run = pending.pop(0)
-            out = os.path.join(root, _output_folder(commands[run]))
-            os.makedirs(out, exist_ok=True)
-            log = open(os.path.join(out, "record.log"), "w")
-            running[run] = (subprocess.Popen([sys.executable, "reacher_lib.py", *commands[run]], cwd=root,
-                                             stdout=log, stderr=subprocess.STDOUT), log, out, time.perf_counter())
-            say(f"record: {run}: {_command(*commands[run])}")
-        time.sleep(0.2)
-        for run, (process, log, out, start) in list(running.items()):
+    recorder = _Recorder({run: _recorded_command(os.path.join(notebooks, run)) for run in runs}, notebooks, root, say)
+    try:
+        while recorder.pending or recorder.running:
+            while recorder.pending and len(recorder.running) < jobs:
+                recorder.start(recorder.pending.pop(0))
+            time.sleep(0.2)
+            recorder.take_in_the_ended()
+    finally:  # Ctrl-C or an error here: no run goes on without us
+        recorder.stop_all()
+    if recorder.failed:
+        raise RuntimeError(f"these runs failed and kept their recorded files: {', '.join(recorder.failed)}")
+    return recorder.made
+
+
+class _Recorder:
+    """`record_runs`' bookkeeping: the runs waiting, the runs running (process, log, output folder,
+    start time), and those made again or failed."""
+
+    def __init__(self, commands: dict[str, list[str]], notebooks: str, root: str, say: Callable[[str], None]) -> None:
+        self.commands, self.notebooks, self.root, self.say = commands, notebooks, root, say
+        self.pending, self.running, self.made, self.failed = list(commands), {}, [], []
+
+    def start(self, run: str) -> None:
+        out = os.path.join(self.root, _output_folder(self.commands[run]))
+        os.makedirs(out, exist_ok=True)
+        log = open(os.path.join(out, "record.log"), "w")
+        process = subprocess.Popen([sys.executable, "reacher_lib.py", *self.commands[run]], cwd=self.root,
+                                   stdout=log, stderr=subprocess.STDOUT)
+        self.running[run] = (process, log, out, time.perf_counter())
+        self.say(f"record: {run}: {_command(*self.commands[run])}")
+
+    def take_in_the_ended(self) -> None:
+        for run, (process, log, out, start) in list(self.running.items()):
             if process.poll() is None:
                 continue
             log.close()
-            del running[run]
+            del self.running[run]
             if process.returncode != 0:
-                failed.append(run)
-                say(f"record: {run} failed (exit {process.returncode}); its output: {os.path.join(out, 'record.log')}")
+                self.failed.append(run)
+                self.say(f"record: {run} failed (exit {process.returncode}); its output: {os.path.join(out, 'record.log')}")
                 continue
-            _copy_recorded_run(out, notebooks, run)
-            made.append(run)
+            _copy_recorded_run(out, self.notebooks, run)
+            self.made.append(run)
             with open(os.path.join(out, "summary.json")) as f:
                 solved = json.load(f)["solved_at"]
-            say(f"record: {run} made again in {(time.perf_counter() - start) / 60:.1f} minutes:"
-                f" {'solved at ' + str(solved) if solved else 'not solved'}")
-    if failed:
-        raise RuntimeError(f"these runs failed and kept their recorded files: {', '.join(failed)}")
-    return made
+            self.say(f"record: {run} made again in {(time.perf_counter() - start) / 60:.1f} minutes:"
+                     f" {'solved at ' + str(solved) if solved else 'not solved'}")
+
+    def stop_all(self) -> None:
+        for process, log, *_ in self.running.values():
+            process.terminate()
+            process.wait()
+            log.close()
 
 
 def _copy_recorded_run(out: str, notebooks: str, run: str) -> None:
