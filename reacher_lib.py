@@ -322,7 +322,9 @@ class ReacherEnv:
             self._client = pb.connect(pb.GUI if render_mode == "human" else pb.DIRECT)
         self._build_scene()
         self._q = self._qd = np.zeros((self.num_arms, JOINTS_PER_ARM))  # joint angles and speeds: the state
-        self._frames = self._frames_before = _arm_frames(self._q)
+        self._poses = np.zeros((2, _POSE_SIZE, self.num_arms))  # the last physics step's and now (`_pose_into`)
+        self._pose_factors = np.ones((JOINTS_PER_ARM, 3, self.num_arms))
+        self._start_pose()
         self._in_goal = np.zeros(self.num_arms, dtype=bool)
         self._steps: int | None = None  # None until reset
 
@@ -375,7 +377,8 @@ class ReacherEnv:
         self._bodies = [self._build_arms(arms) for arms in groups]
         self._joints = [list(range(JOINTS_PER_ARM * len(arms))) for arms in groups]  # per body
         self._arm_slices = [slice(arms.start, arms.stop) for arms in groups]  # each body's rows of an (n, ...) array
-        self._zero_lists = [[0.0] * len(joints) for joints in self._joints]  # no acceleration, per body
+        self._zeros = [0.0] * JOINTS_PER_ARM * n  # no acceleration, for `_velocity_torques`
+        self._joint_spans = [slice(JOINTS_PER_ARM * s.start, JOINTS_PER_ARM * s.stop) for s in self._arm_slices]
         self._goal_bodies: list[int] = []  # made by the first picture: they would slow the physics
 
     def _build_arms(self, arms: range) -> int:
@@ -442,7 +445,7 @@ class ReacherEnv:
             self.np_random = np.random.default_rng(seed)
         n = self.num_arms
         self._q, self._qd = np.zeros((n, JOINTS_PER_ARM)), np.zeros((n, JOINTS_PER_ARM))
-        self._frames = self._frames_before = _arm_frames(self._q)
+        self._start_pose()
         self._write_joint_states()
         start = self.np_random.integers(0, 360, n).astype(np.float64)  # whole degrees, as Random.Range(0, 360)
         self._goal_rate = self.np_random.uniform(-self.goal_speed, self.goal_speed, n)  # degrees per physics step
@@ -466,37 +469,48 @@ class ReacherEnv:
         actions = MAX_TORQUE * np.clip(self._check_actions(actions), -1.0, 1.0)
         if self.observation == "original":
             actions = -actions  # Unity's torque (x, 0, z) is (-x, -z, 0) in our axes
-        pushes = _action_torques(actions)
+        drive = _Drive.of(_action_torques(actions))
         substeps = PHYSICS_STEPS_PER_STEP
-        long_axes = np.empty((substeps, 2, 3, self.num_arms))
+        hands = np.empty((substeps, 3, self.num_arms))
         for k in range(substeps):
-            self._physics_step(pushes)
-            long_axes[k] = self._frames.long_axes
+            self._physics_step(drive)
+            hands[k] = self._poses[1, _HAND]
         self._physics_steps += substeps
         self._steps += 1
-        hands = -(UPPER_LENGTH * long_axes[:, 0] + FOREARM_LENGTH * long_axes[:, 1]).transpose(0, 2, 1)
         goals = self._goal_path[self._physics_steps - substeps + 1:self._physics_steps + 1]
-        distance = np.linalg.norm(hands - goals, axis=2)  # (substeps, num_arms)
-        reward = REWARD_PER_PHYSICS_STEP * (distance < self.goal_radius).sum(axis=0)
-        self._in_goal = distance[-1] < self.goal_radius
+        hands -= goals.transpose(0, 2, 1)
+        squared = (hands * hands).sum(axis=1)  # (substeps, num_arms)
+        reward = REWARD_PER_PHYSICS_STEP * (squared < self.goal_radius**2).sum(axis=0)
+        distance = np.sqrt(squared[-1])
+        self._in_goal = distance < self.goal_radius
         if self.render_mode == "human":
             self._place_goals()
         terminated = np.zeros(self.num_arms, dtype=bool)  # reaching is never over early
         truncated = np.full(self.num_arms, self._steps >= self.max_steps)
         obs = self._observe()
         self.step_seconds += time.perf_counter() - start
-        return obs, reward, terminated, truncated, {"goal_distance": distance[-1]}
+        return obs, reward, terminated, truncated, {"goal_distance": distance}
 
-    def _physics_step(self, pushes: np.ndarray) -> None:
-        """One physics step of PHYSICS_DT as PhysX takes it (`_physx_joint_torques`), for world pushes
-        (2, 3, n) on the bodies: PyBullet is given those torques plus the ones that cancel its own
-        gravity and velocity products, steps, and the arms' state and frames are read back. The
-        pushes are about the world's axes, so their map to the joints follows the pose."""
-        torques = _physx_joint_torques(self._frames_before, self._frames, self._qd, pushes)
-        self._write_torques(torques + self._inverse_dynamics(self._q, self._qd, self._zero_lists))
+    def _physics_step(self, drive: "_Drive") -> None:
+        """One physics step of PHYSICS_DT as PhysX takes it (`_physx_joint_torques`, computed by
+        `_fast_joint_torques`), for the step's world pushes on the bodies. The pushes are about the
+        world's axes, so their map to the joints follows the pose."""
+        self._pybullet_step(_fast_joint_torques(self._poses, self._qd, drive))
+
+    def _pybullet_step(self, torques: np.ndarray) -> None:
+        """Give PyBullet joint torques (n, 4) plus the ones that cancel its own gravity and velocity
+        products, step, and read the arms' state and pose back."""
+        self._write_torques(torques + self._velocity_torques())
         pb.stepSimulation(physicsClientId=self._client)
         self._read_joint_states()
-        self._frames_before, self._frames = self._frames, _arm_frames(self._q)
+        self._poses[0] = self._poses[1]
+        _pose_into(self._poses[1], self._pose_factors, self._q)
+
+    def _start_pose(self) -> None:
+        """Take `_q` as the pose of the last physics step and of now: a start from rest."""
+        _pose_into(self._poses[1], self._pose_factors, self._q)
+        self._poses[0] = self._poses[1]
+        self._q_before = self._q
 
     def bare_physics_step(self, joint_torques: np.ndarray, read_state: bool = False) -> None:
         """Set joint torques (num_arms, 4) and advance PyBullet one physics step, and nothing else:
@@ -549,13 +563,18 @@ class ReacherEnv:
                                          physicsClientId=self._client)
 
     def _read_joint_states(self) -> None:
-        states = []
+        """Read the state into `_q` and `_qd`, and as PyBullet's lists for `_velocity_torques`."""
+        self._q_before = self._q
+        self._angles, self._speeds = [], []
         for body, joints in zip(self._bodies, self._joints):
-            states += pb.getJointStates(body, joints, physicsClientId=self._client)
-        self._q = np.fromiter(map(_ANGLE, states), float, len(states)).reshape(self.num_arms, JOINTS_PER_ARM)
-        self._qd = np.fromiter(map(_SPEED, states), float, len(states)).reshape(self.num_arms, JOINTS_PER_ARM)
+            states = pb.getJointStates(body, joints, physicsClientId=self._client)
+            self._angles += map(_ANGLE, states)
+            self._speeds += map(_SPEED, states)
+        self._q = np.array(self._angles).reshape(self.num_arms, JOINTS_PER_ARM)
+        self._qd = np.array(self._speeds).reshape(self.num_arms, JOINTS_PER_ARM)
 
     def _write_joint_states(self) -> None:
+        self._angles, self._speeds = self._q.ravel().tolist(), self._qd.ravel().tolist()
         for body, joints, arms in zip(self._bodies, self._joints, self._arm_slices):
             pb.resetJointStatesMultiDof(body, joints, self._q[arms].reshape(-1, 1).tolist(),
                                         self._qd[arms].reshape(-1, 1).tolist(), physicsClientId=self._client)
@@ -566,11 +585,11 @@ class ReacherEnv:
         original = self.observation == "original"
         obs = np.empty((self.num_arms, self.observation_size), dtype=np.float32)
         rest_turn = -UNITY_HALF_TURN if original else math.pi
-        for segment, fields in zip(("upper", "forearm"), _segment_states(self._q, self._qd, self._frames, rest_turn)):
+        for segment, fields in zip(("upper", "forearm"), _segment_states(self._q, self._qd, self._poses[1], rest_turn)):
             for name, value in zip(SEGMENT_FIELDS, fields):
                 obs[:, L[f"{segment}_{name}"]] = value
         obs[:, L["goal_position"]] = self._goal_path[self._physics_steps]
-        obs[:, L["hand_position"]] = _hand_positions(self._frames)
+        obs[:, L["hand_position"]] = self._poses[1, _HAND].T
         obs[:, L["goal_speed"]] = self._goal_rate[:, None]
         return _in_unity_axes(obs) if original else obs
 
@@ -592,7 +611,7 @@ class ReacherEnv:
             raise ValueError(f"q and qd must be finite arrays of shape {expected} (arms, joints), "
                              f"got {q.shape} and {qd.shape}")
         self._q, self._qd = q.copy(), qd.copy()
-        self._frames = self._frames_before = _arm_frames(self._q)
+        self._start_pose()
         self._write_joint_states()
         return self._observe()
 
@@ -609,16 +628,20 @@ class ReacherEnv:
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Joint torques (num_arms, 4) that give accelerations `qdd` at angles `q` and speeds `qd`."""
         self._check_open()
-        return self._inverse_dynamics(q, qd, [qdd[arms].ravel().tolist() for arms in self._arm_slices])
+        return self._inverse_dynamics(*(np.asarray(x, dtype=np.float64).ravel().tolist() for x in (q, qd, qdd)))
 
-    def _inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd_lists: list[list[float]]) -> np.ndarray:
-        """`inverse_dynamics` with the accelerations as PyBullet takes them, a list per body: the
-        physics step asks for no acceleration every time (`_zero_lists`), without the checks."""
+    def _inverse_dynamics(self, angles: list[float], speeds: list[float], accelerations: list[float]) -> np.ndarray:
+        """`inverse_dynamics` for the arms' angles, speeds and accelerations as PyBullet's lists."""
         tau = []
-        for body, arms, qdd in zip(self._bodies, self._arm_slices, qdd_lists):
-            tau += pb.calculateInverseDynamics(body, q[arms].ravel().tolist(), qd[arms].ravel().tolist(), qdd,
+        for body, span in zip(self._bodies, self._joint_spans):
+            tau += pb.calculateInverseDynamics(body, angles[span], speeds[span], accelerations[span],
                                                physicsClientId=self._client)
         return np.array(tau).reshape(self.num_arms, JOINTS_PER_ARM)
+
+    def _velocity_torques(self) -> np.ndarray:
+        """The torques that hold the arms against PyBullet's gravity and velocity products now:
+        the inverse dynamics for no acceleration."""
+        return self._inverse_dynamics(self._angles, self._speeds, self._zeros)
 
     # -- pictures and lifetime -----------------------------------------------------------------
 
@@ -867,6 +890,115 @@ def _inverse_inertia_times(torque: np.ndarray, z: np.ndarray) -> np.ndarray:
     return torque / _ACROSS + _ALONG_EXTRA_INVERSE * (z * torque).sum(axis=1)[:, None] * z
 
 
+# -- the same step in few array operations ------------------------------------------------------
+#
+# The named steps above build each pose's Jacobian out of axes and cross products: some 120 NumPy
+# calls a physics step on arrays of 20 numbers, whose own cost, not their arithmetic, was most of
+# the environment's time. The environment steps with the two functions below instead, the same
+# formulas in about 30 calls. `tests/test_env.py` holds them to the named steps within 1e-9 over
+# 300 strong steps.
+#
+# The pose in five calls: every entry of the Jacobian, of the long axes and of the hand's position
+# is a chain of the joints' rotations applied to constants, so it is a sum of products of one of
+# (1, cos q, sin q) for each joint, 3^4 = 81 products at most. The 81 poses with angles in
+# {0, pi/2, pi} fix the coefficients: read off `_arm_frames` at import, they are exact to 1e-15,
+# and only 71 of them are not 0.
+
+
+def _pose_entries(q: np.ndarray) -> np.ndarray:
+    """(n, 57) for angles q (n, 4), from `_arm_frames`: the Jacobian (`_jacobian`) by joint, each
+    joint's column as the upper segment's v and w and the forearm's, then zu, zf and the hand."""
+    frames = _arm_frames(q)
+    jacobian = frames.jacobian.transpose(3, 2, 0, 1).reshape(len(q), -1)
+    return np.concatenate([jacobian, frames.upper_z.T, frames.forearm_z.T, _hand_positions(frames)], axis=1)
+
+
+def _trig_products(q: np.ndarray) -> np.ndarray:
+    """(n, 81): every product of one of (1, cos q_j, sin q_j) for each joint j."""
+    t = np.stack([np.ones_like(q), np.cos(q), np.sin(q)], axis=1)  # (n, 3, joint)
+    return np.einsum("ni,nj,nk,nl->nijkl", *t.transpose(2, 0, 1)).reshape(len(q), -1)
+
+
+def _pose_terms() -> tuple[np.ndarray, np.ndarray]:
+    """The products `_pose_entries` is made of: for each, the factor it takes of each joint (4,
+    terms: rows of `_pose_into`'s factors, 3 per joint), and the matrix (57, terms) that sums them."""
+    grid = np.array(np.meshgrid(*[[0.0, math.pi / 2, math.pi]] * JOINTS_PER_ARM, indexing="ij")).reshape(4, -1).T
+    coefficients = np.linalg.solve(_trig_products(grid), _pose_entries(grid))
+    coefficients[np.abs(coefficients) < 1e-12] = 0.0
+    used = np.flatnonzero(coefficients.any(axis=1))
+    factors = np.array(np.unravel_index(used, (3,) * JOINTS_PER_ARM))  # each joint's 1, cos or sin
+    return factors + 3 * np.arange(JOINTS_PER_ARM)[:, None], coefficients[used].T.copy()
+
+
+_TERM_FACTORS, _TERM_MATRIX = _pose_terms()
+_POSE_SIZE = _TERM_MATRIX.shape[0]
+_JACOBIAN, _LONG_AXES, _HAND = slice(0, 48), slice(48, 54), slice(54, 57)
+
+
+def _pose_into(out: np.ndarray, factors: np.ndarray, q: np.ndarray) -> None:
+    """Write `_pose_entries(q).T` into `out` (57, n), with `factors` (4, 3, n) whose [:, 0] is 1."""
+    np.cos(q.T, out=factors[:, 1])
+    np.sin(q.T, out=factors[:, 2])
+    flat = factors.reshape(3 * JOINTS_PER_ARM, -1)
+    f0, f1, f2, f3 = _TERM_FACTORS
+    products = flat.take(f0, 0) * flat.take(f1, 0)
+    products *= flat.take(f2, 0)
+    products *= flat.take(f3, 0)
+    np.matmul(_TERM_MATRIX, products, out=out)
+
+
+def _pose_motion(pose: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """The bodies' motion (..., 4, 3, n), v and w of each as `_body_motion`, for joint speeds qd
+    (n, 4) in `pose` (..., 57, n)."""
+    jacobian = pose[..., _JACOBIAN, :].reshape(pose.shape[:-2] + (JOINTS_PER_ARM, 12, -1))
+    return (jacobian * qd.T[:, None]).sum(axis=-3).reshape(pose.shape[:-2] + (4, 3, -1))
+
+
+class _Drive(NamedTuple):
+    """An environment step's world pushes (2, 3, n) on the bodies, and as `_fast_joint_torques` takes them."""
+    pushes: np.ndarray
+    along: np.ndarray  # dt * push
+    free: np.ndarray  # dt * push / across, after the drag: a free body's turn from the push's part across it
+
+    @classmethod
+    def of(cls, pushes: np.ndarray) -> "_Drive":
+        along = PHYSICS_DT * pushes
+        return cls(pushes, along, along * (_DRAG_PER_STEP / _ACROSS))
+
+
+_FREE_ALONG = (_DRAG_PER_STEP * _ALONG_EXTRA_INVERSE)[:, :, 0]  # (2, 1)
+
+
+def _fast_joint_torques(poses: np.ndarray, qd: np.ndarray, drive: _Drive) -> np.ndarray:
+    """`_physx_joint_torques` for poses (2, 57, n) (before, now), joint speeds qd (n, 4) and the
+    step's pushes: joint torques (n, 4) for PyBullet, before its own forces are cancelled."""
+    motion = _pose_motion(poses, qd)  # (pose, v and w of each body, 3, n): carried, now
+    z = poses[1, _LONG_AXES].reshape(2, 3, -1)
+    free = (z * drive.along).sum(axis=1)
+    free *= _FREE_ALONG
+    free = free[:, None] * z
+    free += drive.free
+    free += _DRAG_PER_STEP * motion[0, _TURNS]
+    scale = (free * free).sum(axis=1)  # the speed cap
+    np.maximum(scale, _AT_REST, out=scale)
+    np.divide(MAX_ANGULAR_SPEED**2, scale, out=scale)
+    np.minimum(scale, 1.0, out=scale)
+    free *= np.sqrt(scale, out=scale)[:, None]
+    free -= motion[1, _TURNS]  # the turn the joints take out
+    wrenches = np.empty_like(motion[1])  # times dt
+    along = (z * free).sum(axis=1)
+    along *= _ALONG_EXTRA[:, :, 0]
+    np.multiply(along[:, None], z, out=wrenches[_TURNS])
+    wrenches[_TURNS] += _ACROSS * free
+    np.subtract(motion[0, _VELOCITIES], motion[1, _VELOCITIES], out=wrenches[_VELOCITIES])
+    wrenches[_VELOCITIES, 2] -= PHYSICS_DT * GRAVITY
+    wrenches[_VELOCITIES] *= SEGMENT_MASS
+    jacobian = poses[1, _JACOBIAN].reshape(JOINTS_PER_ARM, 12, -1)
+    torques = (jacobian * wrenches.reshape(12, -1)).sum(axis=1)
+    torques *= 1.0 / PHYSICS_DT
+    return torques.T
+
+
 def _torque_map(q: np.ndarray) -> np.ndarray:
     """(n, 4, 4) matrices B with joint torques = B @ (world torques x, y on the upper segment, then
     on the forearm), at angles q: a torque on a body reaches a joint as its component along the
@@ -874,30 +1006,38 @@ def _torque_map(q: np.ndarray) -> np.ndarray:
     return _arm_frames(q).jacobian[[1, 1, 3, 3], [0, 1, 0, 1]].transpose(2, 1, 0)
 
 
-def _quaternion_of_hinges(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Quaternions (n, 4), x y z w, of Rx(a) Ry(b)."""
-    sa, ca, sb, cb = np.sin(a / 2), np.cos(a / 2), np.sin(b / 2), np.cos(b / 2)
-    return np.stack([sa * cb, ca * sb, sa * sb, ca * cb], axis=-1)
+_HINGE_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])  # a body turns by Rx(q0) Ry(-q1), then Rx(q2) Ry(-q3)
+# p r = L(p) r for quaternions x y z w: the rows of L as entries of p, and their signs
+_LEFT_PRODUCT = np.array([[3, 2, 1, 0], [2, 3, 0, 1], [1, 0, 3, 2], [0, 1, 2, 3]]).ravel()
+_LEFT_SIGNS = np.array([[1, -1, 1, 1], [1, 1, -1, 1], [-1, 1, 1, 1], [-1, -1, -1, 1]], dtype=np.float64).ravel()
 
 
-def _quaternion_product(p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """p r for quaternions (n, 4), x y z w: the rotation r, then p."""
-    pv, pw, rv, rw = p[:, :3].T, p[:, 3], r[:, :3].T, r[:, 3]
-    return np.column_stack([(pw * rv + rw * pv + _cross(pv, rv)).T, pw * rw - (pv * rv).sum(axis=0)])
+def _segment_quaternions(q: np.ndarray, rest_turn: float) -> tuple[np.ndarray, np.ndarray]:
+    """Quaternions (n, 4), x y z w, of the upper segment's body, K Rx(rest_turn) = Rx(q0 + rest_turn)
+    Ry(-q1), and of the forearm's, that times Rx(q2) Ry(-q3): the observation's."""
+    half = q * _HINGE_SIGNS
+    half[:, 0] += rest_turn
+    half *= 0.5
+    c, s = np.cos(half), np.sin(half)
+    ca, cb, sa, sb = c[:, 0::2], c[:, 1::2], s[:, 0::2], s[:, 1::2]  # (n, 2): the shoulder, the elbow
+    upper, elbow = np.stack([sa * cb, ca * sb, sa * sb, ca * cb], axis=-1).transpose(1, 0, 2)  # Rx(a) Ry(b)
+    left = (upper[:, _LEFT_PRODUCT] * _LEFT_SIGNS).reshape(-1, 4, 4)
+    return upper, (left @ elbow[:, :, None])[:, :, 0]
 
 
-def _segment_states(q: np.ndarray, qd: np.ndarray, frames: _ArmFrames, rest_turn: float = math.pi
+def _segment_states(q: np.ndarray, qd: np.ndarray, pose: np.ndarray, rest_turn: float = math.pi
                     ) -> tuple[tuple, tuple]:
     """(position, quaternion, angular velocity, velocity) of the upper segment and of the forearm,
     in the observation's meaning (SEGMENT_FIELDS), each (n, 3) or (n, 4), positions relative to
-    the shoulder, velocities of the centres of mass. A body is its hinge frame turned by
-    `rest_turn` about x: pi, or the original's float32 half turn."""
-    v_upper, spin_upper, v_forearm, spin_forearm = _body_motion(frames.jacobian, qd).transpose(0, 2, 1)
-    elbow = -UPPER_LENGTH * frames.upper_z
-    turn_upper = _quaternion_of_hinges(q[:, 0] + rest_turn, -q[:, 1])  # K Rx(t) = Rx(q0 + t) Ry(-q1)
-    turn_forearm = _quaternion_product(turn_upper, _quaternion_of_hinges(q[:, 2], -q[:, 3]))
-    upper = ((-UPPER_CENTRE * frames.upper_z).T, turn_upper, spin_upper, v_upper)
-    forearm = ((elbow - FOREARM_CENTRE * frames.forearm_z).T, turn_forearm, spin_forearm, v_forearm)
+    the shoulder, velocities of the centres of mass, at angles q and speeds qd in `pose` (57, n,
+    `_pose_into`). A body is its hinge frame turned by `rest_turn` about x: pi, or the original's
+    float32 half turn."""
+    v_upper, spin_upper, v_forearm, spin_forearm = _pose_motion(pose, qd).transpose(0, 2, 1)
+    upper_z, forearm_z = pose[_LONG_AXES].reshape(2, 3, -1)
+    elbow = -UPPER_LENGTH * upper_z
+    turn_upper, turn_forearm = _segment_quaternions(q, rest_turn)
+    upper = ((-UPPER_CENTRE * upper_z).T, turn_upper, spin_upper, v_upper)
+    forearm = ((elbow - FOREARM_CENTRE * forearm_z).T, turn_forearm, spin_forearm, v_forearm)
     return upper, forearm
 
 

@@ -2,8 +2,10 @@
 
 import subprocess
 import sys
+import types
 
 import numpy as np
+
 import pytest
 
 import reacher_lib as rl
@@ -527,13 +529,19 @@ def test_a_push_from_rest_accelerates_the_arm_as_its_mass_matrix_predicts():
     np.testing.assert_allclose(qd[0, [1, 3]], 0.0, atol=1e-9)
 
 
-def _physx_step_in_one_block(env, pushes):
-    """`ReacherEnv._physics_step` as one block of arithmetic, the formulas of PhysX's order in one
-    place with the operations in the order the recorded runs were made with."""
-    speeds = env._qd.T
-    before, frames = env._frames_before.jacobian, env._frames.jacobian
-    carried, now = (before * speeds).sum(axis=2), (frames * speeds).sum(axis=2)
-    z = env._frames.long_axes
+def _named_physics_step(env, drive):
+    """`ReacherEnv._physics_step` with the named steps, `_physx_joint_torques` on `_arm_frames`."""
+    frames_before, frames = rl._arm_frames(env._q_before), rl._arm_frames(env._q)
+    env._pybullet_step(rl._physx_joint_torques(frames_before, frames, env._qd, drive.pushes))
+
+
+def _physx_step_in_one_block(env, drive):
+    """`_named_physics_step` as one block of arithmetic, the formulas of PhysX's order in one
+    place with the operations in the order the named steps take them."""
+    pushes, speeds = drive.pushes, env._qd.T
+    before, frames = rl._arm_frames(env._q_before).jacobian, rl._arm_frames(env._q)
+    carried, now = (before * speeds).sum(axis=2), (frames.jacobian * speeds).sum(axis=2)
+    z = frames.long_axes
     across = np.array([rl.UPPER_INERTIA[0], rl.FOREARM_INERTIA[0]])[:, None, None]
     along = np.array([rl.UPPER_INERTIA[2], rl.FOREARM_INERTIA[2]])[:, None, None]
     u = carried[1::2] + rl.PHYSICS_DT * (pushes / across + (1 / along - 1 / across) * (z * pushes).sum(axis=1)[:, None] * z)
@@ -544,11 +552,7 @@ def _physx_step_in_one_block(env, pushes):
     wrenches[1::2] = (across * turn + (along - across) * (z * turn).sum(axis=1)[:, None] * z) / rl.PHYSICS_DT
     wrenches[0::2] = rl.SEGMENT_MASS / rl.PHYSICS_DT * (carried[0::2] - now[0::2])
     wrenches[0::2, 2] -= rl.SEGMENT_MASS * rl.GRAVITY
-    torques = (frames * wrenches[:, :, None]).sum(axis=(0, 1)).T
-    env._write_torques(torques + env.inverse_dynamics(env._q, env._qd, np.zeros_like(env._q)))
-    rl.pb.stepSimulation(physicsClientId=env._client)
-    env._read_joint_states()
-    env._frames_before, env._frames = env._frames, rl._arm_frames(env._q)
+    env._pybullet_step((frames.jacobian * wrenches[:, :, None]).sum(axis=(0, 1)).T)
 
 
 def _random_episode(arms, observation, steps=300):
@@ -567,10 +571,42 @@ def _random_episode(arms, observation, steps=300):
 @pytest.mark.parametrize("observation", rl.OBSERVATIONS)
 @pytest.mark.parametrize("arms", [1, 20, 30])
 def test_the_named_physx_steps_make_the_arm_of_the_one_block_formulas_to_the_last_bit(monkeypatch, arms, observation):
-    # recorded runs and checkpoints were made with the one-block arithmetic: the named steps must
-    # give the very same floats, not merely close ones
+    # the named steps are the formulas' readable form: they must give the very same floats
+    monkeypatch.setattr(rl.ReacherEnv, "_physics_step", _named_physics_step)
     named = _random_episode(arms, observation)
     monkeypatch.setattr(rl.ReacherEnv, "_physics_step", _physx_step_in_one_block)
     one_block = _random_episode(arms, observation)
     assert len(named) == len(one_block) == 1201
     assert all(np.array_equal(a, b) for a, b in zip(named, one_block))
+
+
+def _follow(env, other):
+    """Put `env`'s arms in `other`'s state, the last physics step's pose included."""
+    env._q, env._qd, env._q_before = other._q.copy(), other._qd.copy(), other._q_before.copy()
+    env._write_joint_states()
+    rl._pose_into(env._poses[0], env._pose_factors, env._q_before)
+    rl._pose_into(env._poses[1], env._pose_factors, env._q)
+
+
+@pytest.mark.parametrize("observation", rl.OBSERVATIONS)
+@pytest.mark.parametrize("arms", [1, 20, 30])
+def test_the_fast_physics_step_is_the_named_steps_within_1e_9(arms, observation):
+    # the environment steps with `_fast_joint_torques`: from each state of 300 strong steps of the
+    # named steps' arm, one step of each lands within 1e-9. (Whole runs drift apart further: a
+    # flailing arm amplifies a last-bit difference about tenfold in 25 steps.)
+    rng = np.random.default_rng(7)
+    with (rl.ReacherEnv(arms, seed=3, observation=observation) as fast,
+          rl.ReacherEnv(arms, seed=3, observation=observation) as named):
+        named._physics_step = types.MethodType(_named_physics_step, named)
+        fast.reset(), named.reset()
+        fastest = 0.0
+        for t in range(300):
+            actions = rng.uniform(-1.3, 1.3, (arms, 4)) if t % 50 < 40 else np.sign(rng.normal(size=(arms, 4)))
+            _follow(fast, named)
+            (fast_obs, fast_reward, *_), (named_obs, named_reward, *_) = fast.step(actions), named.step(actions)
+            for a, b in zip(fast.joint_states(), named.joint_states()):
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(fast_reward, named_reward)
+            np.testing.assert_allclose(fast_obs, named_obs, rtol=1e-6, atol=1e-5)  # float32 of numbers up to ~100
+            fastest = max(fastest, np.abs(named._qd).max())
+    assert fastest > rl.MAX_ANGULAR_SPEED  # the arms were flailing
