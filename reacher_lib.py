@@ -61,6 +61,14 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
+#: The torch threads a learner takes (`train`, `bench`, and every loop of one's own: importing this
+#: module sets torch to it). On two cores, the default update (batch 256, 128 units) made 277 a
+#: second on one thread and 323 on two with the cores free, and 185 and 70 beside one busy process
+#: per core: a second thread gains a sixth on a quiet machine and loses more than half on a busy
+#: one. Matrices this small gain nothing from the many cores of a bigger machine either.
+LEARNER_THREADS = 1
+torch.set_num_threads(LEARNER_THREADS)
+
 
 @contextlib.contextmanager
 def _quiet_c_output() -> Iterator[None]:
@@ -1749,6 +1757,7 @@ class DDPGAgent:
         self.learning_interval = c.learning_interval(1)  # steps between learning phases, this episode
         self.learn_seconds = 0.0  # time spent learning in `step`: a hook for timing
         self._last_actor_loss = 0.0
+        self._batch_q: torch.Tensor | None = None  # the first critic's Q of the batch, set by critic_loss
 
     def reset(self) -> None:
         """Start an episode: set this episode's noise scale and learning interval, restart the noise."""
@@ -1815,7 +1824,9 @@ class DDPGAgent:
             next_q = functools.reduce(torch.minimum, [target(batch.next_obs, next_actions).squeeze(1)
                                                       for target in self.critic_targets])
             target = td_target(batch.rewards, next_q, batch.terminated, batch.discounts)
-        losses = [F.mse_loss(critic(batch.obs, batch.actions).squeeze(1), target) for critic in self.critics]
+        q = [critic(batch.obs, batch.actions).squeeze(1) for critic in self.critics]
+        self._batch_q = q[0].detach()  # for `learn`'s mean_q, without a further forward
+        losses = [F.mse_loss(x, target) for x in q]
         return sum(losses[1:], losses[0])
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
@@ -1839,9 +1850,12 @@ class DDPGAgent:
         steps on `actor_loss` and the targets follow (`update_targets`).
         """
         c = self.config
-        with torch.no_grad():  # what the critic believes of the batch: a diagnostic, as CleanRL logs qf1_values
-            mean_q = self.critics[0](batch.obs, batch.actions).mean().item()
+        self._batch_q = None
         critic_loss = self.critic_loss(batch)
+        if self._batch_q is None:  # a critic_loss of one's own: ask the critic
+            with torch.no_grad():
+                self._batch_q = self.critics[0](batch.obs, batch.actions)
+        mean_q = self._batch_q.mean().item()  # what the critic believes of the batch, as CleanRL logs qf1_values
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         if c.grad_clip is not None:
@@ -2358,7 +2372,7 @@ def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: i
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
           threshold: float = SOLVE_THRESHOLD, window: int = SOLVE_WINDOW, stop_when_solved: bool = True,
           checkpoint: str | os.PathLike | None = None, checkpoint_every: int = 10, resume: bool = False,
-          progress: bool = True, overlap: bool = True) -> TrainingHistory:
+          progress: bool = True, overlap: bool = True, torch_threads: int | None = None) -> TrainingHistory:
     """Train `agent` on `env` for up to `max_episodes` episodes; stop when solved unless told to go on.
 
     Every step, all arms act in one forward pass and their transitions go to the one shared
@@ -2371,10 +2385,13 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
     episodes, at the end, and at Ctrl-C (which stops cleanly and returns what there is);
     `resume=True` continues from that file. A NaN or inf loss stops training with a RuntimeError
-    and leaves the last good checkpoint in place.
+    and leaves the last good checkpoint in place. The agent learns with `torch_threads` torch
+    threads (default `learner_threads`), and torch's own setting is restored at the end.
     """
     for name, value in (("max_episodes", max_episodes), ("checkpoint_every", checkpoint_every)):
         _check_positive_int(value, name)
+    if torch_threads is not None:
+        _check_positive_int(torch_threads, "torch_threads")
     if (env.num_arms, env.observation_size, env.action_size) != (agent.num_arms, agent.obs_size, agent.action_size):
         raise ValueError(f"the agent is for {agent.num_arms} arms of ({agent.obs_size} obs, {agent.action_size}"
                          f" actions), the environment has {env.num_arms} of ({env.observation_size}, {env.action_size})")
@@ -2385,7 +2402,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
         arm_rows, before, critic_losses, mean_q = _resume_run(checkpoint, agent, tracker)
     worker = EnvWorker(env) if overlap else None
     threads = torch.get_num_threads()  # restored at the end
-    torch.set_num_threads(learner_threads(overlap))
+    torch.set_num_threads(torch_threads or learner_threads(overlap))
     physics = worker or env  # whichever steps the arms keeps the time spent in env.step
     episode = worker.rollout if worker else functools.partial(rollout, env)
     start, physics_start, steps_start = time.perf_counter(), physics.step_seconds, agent.steps
@@ -2428,13 +2445,12 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
 
 
 def learner_threads(overlap: bool) -> int:
-    """The torch threads `train` learns with: torch's setting, less one core for the worker when the
-    loops overlap (two programs busy-waiting for the same cores slow each other down many times over)."""
-    threads = torch.get_num_threads()
-    if not overlap:
-        return threads
+    """The torch threads `train` learns with unless told otherwise: LEARNER_THREADS in both loops.
+    Overlapped, the worker has a core of its own; a learner with more threads than the cores left
+    would spin-wait against it (two programs busy-waiting for the same cores slow each other down
+    many times over)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(threads, cores - 1))
+    return max(1, min(LEARNER_THREADS, cores - 1 if overlap else cores))
 
 
 def _end_worker(worker: EnvWorker | None, env: ReacherEnv) -> None:
@@ -4006,8 +4022,6 @@ def _run_to_train(args: argparse.Namespace) -> tuple[DDPGConfig, int, int, int]:
 
 
 def _cmd_train(args: argparse.Namespace) -> None:
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
     out = args.resume or args.out
     checkpoint = os.path.join(out, "checkpoint.pt")
     config, arms, seed, budget = _run_to_train(args)
@@ -4016,7 +4030,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
         agent = DDPGAgent.for_env(env, config, seed=seed)
         try:
             history = train(env, agent, budget, checkpoint=checkpoint, resume=bool(args.resume),
-                            progress=not args.quiet, overlap=not args.no_overlap)
+                            progress=not args.quiet, overlap=not args.no_overlap, torch_threads=args.threads)
         except ValueError as exc:  # for example a checkpoint of another configuration or arm
             sys.exit(f"reacher_lib.py: train: {exc}")
         agent.save(os.path.join(out, "agent.pt"), optimizers=False)  # the trained agent alone, small
@@ -4024,7 +4038,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
     _save_figure(plot_scores(history), os.path.join(out, "scores.png"))
     history.write_summary(os.path.join(out, "summary.json"), seed=seed, num_arms=arms, max_episodes=budget,
                           overlap=not args.no_overlap, config=dataclasses.asdict(config),
-                          torch_threads=learner_threads(not args.no_overlap), resumed=bool(args.resume),
+                          torch_threads=args.threads or learner_threads(not args.no_overlap), resumed=bool(args.resume),
                           command=" ".join(["python reacher_lib.py", *args.argv]))
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
     episodes = len(history.episode_scores)
@@ -4439,7 +4453,9 @@ def _add_train_command(commands) -> None:
     train_cmd.add_argument("--set", type=_config_setting, action="append", default=[], metavar="FIELD=VALUE",
                            help="change one DDPGConfig field, e.g. --set n_step=1 --set noise=gaussian (repeatable;"
                            " default: none, DDPGConfig's defaults)")
-    train_cmd.add_argument("--threads", type=_positive_int, metavar="N", help="torch threads (default: torch's choice)")
+    train_cmd.add_argument("--threads", type=_positive_int, metavar="N", help="torch threads for the learner (default:"
+                           " LEARNER_THREADS, 1: on two cores a second thread made updates a sixth faster on a quiet"
+                           " machine and 2.7 times slower beside one busy process per core)")
     train_cmd.add_argument("--no-overlap", action="store_true", help="step the arms in this process, one thing at"
                            " a time, as the notebooks teach (default: the arms step in a second process while the"
                            " agent learns; both are deterministic)")

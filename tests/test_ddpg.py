@@ -285,6 +285,27 @@ def test_learn_returns_losses_and_moves_the_targets_by_tau():
         torch.testing.assert_close(t, 0.25 * l + 0.75 * b)
 
 
+def test_learn_reports_mean_q_for_a_critic_loss_of_ones_own_too():
+    # the library's critic_loss hands learn its Q of the batch; a learner's own asks the critic again
+    class OwnLoss(rl.DDPGAgent):
+        def critic_loss(self, batch):
+            with torch.no_grad():
+                target = batch.rewards + batch.discounts * self.critic_targets[0](
+                    batch.next_obs, self.actor_target(batch.next_obs)).squeeze(1)
+            return torch.nn.functional.mse_loss(self.critics[0](batch.obs, batch.actions).squeeze(1), target)
+
+    rng = np.random.default_rng(0)
+    for cls in (rl.DDPGAgent, OwnLoss):
+        agent = cls(33, 4, 2, rl.DDPGConfig(**SMALL, n_step=1), seed=0)
+        for _ in range(10):
+            agent.step(rng.normal(size=(2, 33)), rng.uniform(-1, 1, (2, 4)), rng.random(2), rng.normal(size=(2, 33)),
+                       np.zeros(2))
+        batch = agent.buffer.sample(16)
+        with torch.no_grad():
+            q_before = agent.critics[0](batch.obs, batch.actions).mean().item()
+        assert agent.learn(batch)["mean_q"] == pytest.approx(q_before)
+
+
 def test_td_target_bootstraps_unless_terminated():
     agent = rl.DDPGAgent(3, 1, 1, rl.DDPGConfig(actor_hidden=(8,), critic_hidden=(8,), batch_size=2,
                                                 gamma=0.9, n_step=1, lr_critic=1e-9, lr_actor=1e-9, grad_clip=None), seed=0)

@@ -3,6 +3,8 @@
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import types
 
@@ -12,6 +14,8 @@ import pytest
 import torch
 
 import reacher_lib as rl
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 # -- the solve criterion -----------------------------------------------------------------------
@@ -356,6 +360,31 @@ def test_loops_benchmark_times_each_interval_both_ways_and_restores_torch_thread
     assert result["worker_start_seconds"] > 0 and result["ratio_for_100_episodes"] > 0
     assert torch.get_num_threads() == threads == result["torch_threads"]["sequential"]
     assert result["torch_threads"]["overlapped"] == rl.learner_threads(True) <= threads
+
+
+def test_importing_the_module_sets_torch_to_the_learners_threads():
+    out = subprocess.run([sys.executable, "-c", "import reacher_lib, torch; print(torch.get_num_threads())"],
+                         capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.split()[-1] == str(rl.LEARNER_THREADS) == "1"
+
+
+def test_train_learns_on_the_threads_asked_for_and_gives_torchs_back():
+    seen = []
+
+    class Watched(rl.DDPGAgent):
+        def learn(self, batch):
+            seen.append(torch.get_num_threads())
+            return super().learn(batch)
+
+    config = rl.DDPGConfig(warmup_steps=20, batch_size=16, actor_hidden=(16, 16), critic_hidden=(16, 16))
+    threads = torch.get_num_threads()
+    with rl.ReacherEnv(2, seed=0, max_steps=30) as env:
+        for asked in (None, 2):
+            seen.clear()
+            rl.train(env, Watched.for_env(env, config, seed=0), 1, progress=False, overlap=False, torch_threads=asked)
+            assert set(seen) == {asked or rl.learner_threads(False)} and torch.get_num_threads() == threads
+        with pytest.raises(ValueError, match="torch_threads"):
+            rl.train(env, Watched.for_env(env, config, seed=0), 1, progress=False, overlap=False, torch_threads=0)
 
 
 def test_learner_benchmark_runs_on_the_threads_asked_for_and_gives_them_back():
