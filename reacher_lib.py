@@ -906,11 +906,11 @@ def _inverse_inertia_times(torque: np.ndarray, z: np.ndarray) -> np.ndarray:
 # formulas in about 30 calls. `tests/test_env.py` holds them to the named steps within 1e-9 over
 # 300 strong steps.
 #
-# The pose in five calls: every entry of the Jacobian, of the long axes and of the hand's position
+# The pose in ten calls: every entry of the Jacobian, of the long axes and of the hand's position
 # is a chain of the joints' rotations applied to constants, so it is a sum of products of one of
 # (1, cos q, sin q) for each joint, 3^4 = 81 products at most. The 81 poses with angles in
-# {0, pi/2, pi} fix the coefficients: read off `_arm_frames` at import, they are exact to 1e-15,
-# and only 71 of them are not 0.
+# {0, pi/2, pi} fix the coefficients: read off `_arm_frames` at import, they give its entries to
+# 1e-14, and 71 of the products take part.
 
 
 def _pose_entries(q: np.ndarray) -> np.ndarray:
