@@ -56,7 +56,8 @@ def test_record_lists_every_recorded_run_of_the_notebooks_and_refuses_unknown_on
     rl.main(["record", "--list"])
     listed = capsys.readouterr().out.splitlines()
     assert any(line.startswith("default_runs/seed0: python reacher_lib.py train --seed 0") for line in listed)
-    assert sum(line.startswith("failure_modes/") for line in listed) == 30
+    assert sum(line.startswith("failure_modes/") for line in listed) == 27
+    assert sum(line.startswith("default_runs/") for line in listed) == 6
     with pytest.raises(SystemExit) as stop:
         rl.main(["record", "no_such_runs"])
     assert stop.value.code == 2 and "see `record --list`" in capsys.readouterr().err
