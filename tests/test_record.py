@@ -2,8 +2,11 @@
 command its summary.json holds, and its files replace the recorded ones."""
 
 import json
+import os
+import re
 import shutil
 
+import numpy as np
 import pytest
 
 import reacher_lib as rl
@@ -61,3 +64,20 @@ def test_record_lists_every_recorded_run_of_the_notebooks_and_refuses_unknown_on
     with pytest.raises(SystemExit) as stop:
         rl.main(["record", "no_such_runs"])
     assert stop.value.code == 2 and "see `record --list`" in capsys.readouterr().err
+
+
+def test_the_readme_results_table_is_what_the_recorded_default_runs_hold():
+    with open(os.path.join(rl.MODULE_FOLDER, "README.md")) as f:
+        readme = f.read()
+    rows = re.findall(r"^\| (\d) \| (sequential|overlapped) \| (\d+) \| (\d+) \| ([\d.]+) \| ([\d,]+) \| (\d+) MiB \|$",
+                      readme, re.MULTILINE)
+    assert len(rows) == 6, "the README's results table has a row for each seed and loop"
+    for seed, loop, solved_at, first30, minutes, updates, memory in rows:
+        folder = os.path.join(rl.NOTEBOOKS, "default_runs", f"seed{seed}" if loop == "sequential" else f"overlapped_seed{seed}")
+        with open(os.path.join(folder, "summary.json")) as f:
+            summary = json.load(f)
+        scores = np.loadtxt(os.path.join(folder, "scores.csv"), delimiter=",", skiprows=1, usecols=1)
+        assert (summary["overlap"], summary["seed"]) == (loop == "overlapped", int(seed))
+        assert summary["solved_at"] == int(solved_at) and int(np.argmax(scores >= 30)) + 1 == int(first30)
+        assert f"{summary['wall_seconds'] / 60:.2f}" == minutes and f"{summary['updates']:,}" == updates
+        assert round(summary["peak_memory_mib"]) == int(memory)
