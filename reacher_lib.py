@@ -1305,8 +1305,20 @@ class ReplayBuffer:
         _check_positive_int(batch_size, "batch_size")
         if batch_size > self._size:
             raise ValueError(f"cannot sample {batch_size} transitions: the buffer holds {self._size}")
-        index = self._rng.integers(0, self._size, batch_size)
+        return self.gather(self.draw(batch_size))
+
+    def draw(self, batch_size: int, size: int | None = None) -> np.ndarray:
+        """The slots of a minibatch: `batch_size` of the first `size` (default: those filled), drawn
+        uniformly with replacement, as `sample` draws them."""
+        return self._rng.integers(0, self._size if size is None else size, batch_size)
+
+    def gather(self, index: np.ndarray) -> Batch:
+        """The transitions in slots `index`, as a `Batch` of tensors."""
         return Batch(*(torch.from_numpy(getattr(self, name)[index]) for name in Batch._fields))
+
+    def next_slots(self, arms: int) -> tuple[np.ndarray, int]:
+        """Where the next `add` of `arms` transitions writes, and how many the buffer then holds."""
+        return (self._next + np.arange(arms)) % self.capacity, min(self._size + arms, self.capacity)
 
 
 class NStepReturns:
@@ -1329,6 +1341,10 @@ class NStepReturns:
     def reset(self) -> None:
         """Forget the episode so far: windows do not reach across episodes."""
         self._recent.clear()
+
+    def returns_next(self) -> bool:
+        """Whether the next `push` returns a transition (from the episode's n-th step on)."""
+        return len(self._recent) + 1 >= self.n
 
     def push(self, obs, actions, rewards, next_obs, terminated) -> tuple | None:
         self._recent.append((obs, actions, np.asarray(rewards, dtype=np.float64), np.asarray(terminated, dtype=bool)))
@@ -1758,6 +1774,7 @@ class DDPGAgent:
         self.learn_seconds = 0.0  # time spent learning in `step`: a hook for timing
         self._last_actor_loss = 0.0
         self._batch_q: torch.Tensor | None = None  # the first critic's Q of the batch, set by critic_loss
+        self._ahead: tuple | None = None  # what `learn_ahead` did for the coming step
 
     def reset(self) -> None:
         """Start an episode: set this episode's noise scale and learning interval, restart the noise."""
@@ -1766,6 +1783,7 @@ class DDPGAgent:
         self.learning_interval = self.config.learning_interval(self.episodes)
         self.noise.reset()
         self.n_step_returns.reset()
+        self._ahead = None
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise (uniform
@@ -1798,13 +1816,41 @@ class DDPGAgent:
         if transition is not None:
             self.buffer.add(*transition)
         self.steps += 1
-        if self.steps <= c.warmup_steps or len(self.buffer) < c.batch_size or self.steps % self.learning_interval:
+        if not self._learns_at(self.steps, len(self.buffer)):
             return None
         start = time.perf_counter()
-        for _ in range(c.learn_times):
-            losses = self.learn(self.buffer.sample(c.batch_size))
+        ahead, self._ahead = self._ahead, None
+        done, index, losses = ahead[1:] if ahead is not None and ahead[0] == self.steps else (0, None, None)
+        for _ in range(done, c.learn_times):
+            losses = self.learn(self.buffer.sample(c.batch_size) if index is None else self.buffer.gather(index))
+            index = None
         self.learn_seconds += time.perf_counter() - start
         return losses
+
+    def _learns_at(self, steps: int, buffered: int) -> bool:
+        """Whether `step` learns at its `steps`-th call with `buffered` transitions in the buffer."""
+        c = self.config
+        return steps > c.warmup_steps and buffered >= c.batch_size and steps % self.learning_interval == 0
+
+    def learn_ahead(self) -> None:
+        """The overlapped loop's head start (`EnvWorker.rollout`): while the arms take a step, do the
+        updates that `step` will do once that step is stored, as far as their minibatches hold
+        none of the transitions it will store (which are not there yet); `step` does the rest.
+        Every update, minibatch and draw is the one `step` alone makes: only the time differs."""
+        c, self._ahead = self.config, None
+        if type(self.buffer) is not ReplayBuffer:  # a buffer of one's own: `step` does the learning
+            return
+        slots, buffered = self.buffer.next_slots(self.num_arms if self.n_step_returns.returns_next() else 0)
+        if not self._learns_at(self.steps + 1, buffered):
+            return
+        start, done, index, losses = time.perf_counter(), 0, None, None
+        while done < c.learn_times:
+            index = self.buffer.draw(c.batch_size, buffered)
+            if np.isin(index, slots).any():  # it needs the coming step: `step` learns from it
+                break
+            losses, index, done = self.learn(self.buffer.gather(index)), None, done + 1
+        self._ahead = (self.steps + 1, done, index, losses)
+        self.learn_seconds += time.perf_counter() - start
 
     # -- one update, in its named parts ----------------------------------------------------------
 
@@ -2209,12 +2255,12 @@ def _env_worker() -> None:
 
 
 class EnvWorker:
-    """A copy of a ReacherEnv stepping in its own process, so that the arms take one step while this
-    process learns from the last: the overlapped training loop, `train(..., overlap=True)`.
+    """A copy of a ReacherEnv stepping in its own process, so that this process can learn while the
+    arms take a step: the overlapped training loop, `train(..., overlap=True)`.
 
     step_async(actions) starts a step and step_wait() returns (obs, reward, terminated, truncated),
-    as in Gymnasium's AsyncVectorEnv; `rollout(policy)` is `rollout` with each step's physics
-    started before the previous transition is handed on. The copy starts from the environment's
+    as in Gymnasium's AsyncVectorEnv; `rollout(policy, while_stepping=...)` is `rollout`, with
+    `while_stepping()` run while each step's physics runs. The copy starts from the environment's
     settings and generator (`ReacherEnv.__getstate__`); `close()` ends the process and leaves the
     copy's generator in `np_random`. A worker that dies raises RuntimeError on the next reply.
 
@@ -2284,23 +2330,21 @@ class EnvWorker:
     def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return self._receive()
 
-    def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None) -> Iterator[Transition]:
-        """One episode as `rollout` yields it, with the physics one step ahead: the action for step
-        t + 1 is chosen, and its physics started, before transition t is yielded, so that whatever
-        the caller does with transition t (learn from it) runs while the arms move."""
+    def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
+                while_stepping: Callable[[], object] | None = None) -> Iterator[Transition]:
+        """One episode as `rollout` yields it, step for step, calling `while_stepping()` (`train`:
+        the agent's `learn_ahead`) while each step's physics runs in the worker."""
         obs = self.reset(seed)
-        actions = policy(obs)
-        self.step_async(actions)
         while True:
+            actions = policy(obs)
+            self.step_async(actions)
+            if while_stepping is not None:
+                while_stepping()
             next_obs, rewards, terminated, truncated = self.step_wait()
-            done = (terminated | truncated).all()
-            if not done:
-                next_actions = policy(next_obs)
-                self.step_async(next_actions)
             yield Transition(obs, actions, rewards, next_obs, terminated, truncated)
-            if done:
+            if (terminated | truncated).all():
                 return
-            obs, actions = next_obs, next_actions
+            obs = next_obs
 
     def close(self) -> None:
         """End the worker process (waiting for a step under way first); safe to call twice."""
@@ -2347,6 +2391,14 @@ def _resume_run(checkpoint: str | os.PathLike | None, agent: DDPGAgent, tracker:
     return arm_rows, before, list(before.pop("critic_losses")), list(before.pop("mean_q"))
 
 
+def _training_rollout(env: ReacherEnv, worker: EnvWorker | None, agent) -> Callable:
+    """How a training episode moves the arms: `rollout` in this process, or the worker's, the agent
+    learning ahead (if it can) while each step's physics runs."""
+    if worker is None:
+        return functools.partial(rollout, env)
+    return functools.partial(worker.rollout, while_stepping=getattr(agent, "learn_ahead", None))
+
+
 def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: int,
                    checkpoint: str | os.PathLike | None) -> tuple[np.ndarray, float, float]:
     """One training episode (`number`, from 1): every step the arms act on the agent's noisy
@@ -2377,9 +2429,10 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
 
     Every step, all arms act in one forward pass and their transitions go to the one shared
     buffer. With `overlap` (the default) a copy of `env` steps in a worker process (`EnvWorker`)
-    while this one learns: the arms take step t + 1 while the agent stores step t and does the
-    updates it schedules, so the action for step t + 1 comes from the networks as they were
-    before those updates. The order of every draw is fixed, so the same seeds give the same run.
+    while this one learns: while the arms take step t, the agent does the updates that step t
+    will schedule whose minibatches do not hold its transitions (`DDPGAgent.learn_ahead`), and
+    the rest once it is stored. Every update and draw is the plain loop's, so both loops make
+    the same run from the same seeds (with the same torch threads); only the time differs.
     `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it.
 
     With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`
@@ -2404,7 +2457,7 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     threads = torch.get_num_threads()  # restored at the end
     torch.set_num_threads(torch_threads or learner_threads(overlap))
     physics = worker or env  # whichever steps the arms keeps the time spent in env.step
-    episode = worker.rollout if worker else functools.partial(rollout, env)
+    episode = _training_rollout(env, worker, agent)
     start, physics_start, steps_start = time.perf_counter(), physics.step_seconds, agent.steps
 
     def history(interrupted: bool = False) -> TrainingHistory:
@@ -3802,7 +3855,7 @@ def _episode_seconds(env: ReacherEnv, agent: DDPGAgent, overlap: bool) -> float:
     with EnvWorker(env) if overlap else contextlib.nullcontext() as worker, _torch_threads(learner_threads(overlap)):
         if worker is not None:
             worker.reset()  # waits for the worker to start
-        episode = worker.rollout if worker else functools.partial(rollout, env)
+        episode = _training_rollout(env, worker, agent)
         start = time.perf_counter()
         agent.reset()
         for step in episode(agent.act):

@@ -114,25 +114,23 @@ def test_train_is_reproducible_from_the_seeds():
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
-def test_both_loops_are_deterministic_and_the_overlapped_acts_one_update_behind():
+def test_both_loops_make_the_same_run_from_the_same_seeds():
     def run(overlap, **config):
         env, agent = quick_setup(seed=4, **config)
-        history = rl.train(env, agent, max_episodes=2, window=100, progress=False, overlap=overlap)
-        weights = torch.cat([p.detach().flatten() for p in agent.actor_local.parameters()])
+        history = rl.train(env, agent, max_episodes=3, window=100, progress=False, overlap=overlap)
+        weights = torch.cat([p.detach().flatten() for p in agent.critics.parameters()])
         next_goals = env.reset()[0][:, rl.OBSERVATION_LAYOUT["goal_speed"]]
         return history.arm_scores, weights, agent.updates, next_goals
 
-    for overlap in (True, False):
-        first, second = run(overlap), run(overlap)
-        np.testing.assert_array_equal(first[0], second[0])  # the same seed gives the same run
-        assert torch.equal(first[1], second[1]) and first[2] == second[2] > 0
-    # Without learning (all steps warm-up), the two loops see the same physics, and the environment's
-    # generator goes on from where the worker's copy left it.
-    overlapped, sequential = run(True, warmup_steps=1000), run(False, warmup_steps=1000)
-    np.testing.assert_array_equal(overlapped[0], sequential[0])
-    np.testing.assert_array_equal(overlapped[3], sequential[3])
-    # With learning, the overlapped loop acts before the step's updates: another (still seeded) run.
-    assert not np.array_equal(run(True)[0], run(False)[0])
+    # the overlapped loop learns while the worker steps, yet every update and draw is the plain loop's,
+    # with minibatches that hold the step under way (a buffer of 120, full and wrapping, two updates a
+    # step) or seldom do (one of 5,000); and the environment's generator goes on from the worker's
+    for config in ({}, {"buffer_size": 120, "learn_times": 2, "warmup_steps": 20}):
+        overlapped, sequential = run(True, **config), run(False, **config)
+        np.testing.assert_array_equal(overlapped[0], sequential[0])
+        assert torch.equal(overlapped[1], sequential[1]) and overlapped[2] == sequential[2] > 0
+        np.testing.assert_array_equal(overlapped[3], sequential[3])
+    assert not np.array_equal(run(True)[0], run(True, lr_actor=1e-2)[0])  # scores that tell runs apart
 
 
 def _children() -> set[int]:
