@@ -65,6 +65,20 @@ def test_buffer_sampling_is_seeded():
     torch.testing.assert_close(a.sample(32).rewards, b.sample(32).rewards)
 
 
+def test_buffer_says_where_the_next_add_writes_and_draws_as_sample_does():
+    """What the overlapped loop needs to learn before a step is stored: where it will go, and a
+    minibatch drawn from the buffer as it will be, exactly as `sample` would draw it then."""
+    buffer, twin = rl.ReplayBuffer(50, 3, 2, seed=3), rl.ReplayBuffer(50, 3, 2, seed=3)
+    for k in range(3):
+        slots, size = buffer.next_slots(20)
+        assert slots.tolist() == [(20 * k + i) % 50 for i in range(20)] and size == min(20 * (k + 1), 50)
+        for b in (buffer, twin):
+            b.add(*transitions(20, start=20 * k))
+        np.testing.assert_array_equal(buffer.rewards[slots], np.arange(20 * k, 20 * k + 20))
+    index = buffer.draw(16, size)
+    torch.testing.assert_close(buffer.gather(index).rewards, twin.sample(16).rewards)
+
+
 def test_buffer_refuses_to_sample_more_than_it_holds():
     buffer = rl.ReplayBuffer(100, 3, 2)
     buffer.add(*transitions(5))
@@ -436,7 +450,9 @@ def test_n_step_returns_alone_give_the_transition_begun_n_steps_ago():
     assert obs[0, 0] == 0.0 and next_obs[0, 0] == 2.0 and ret[0] == pytest.approx(1 + 0.9 * 2)
     assert not terminated[0] and discount.tolist() == pytest.approx([0.81])
     returns.reset()
+    assert not returns.returns_next()  # the episode's first push gives nothing yet, its n-th does
     assert returns.push(np.zeros((1, 3)), np.zeros((1, 1)), [1.0], np.ones((1, 3)), [False]) is None
+    assert returns.returns_next()
     with pytest.raises(ValueError, match="gamma must be in \\[0, 1\\]"):
         rl.NStepReturns(3, 1.5)
 
