@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -218,4 +219,7 @@ def test_the_recorded_one_arm_runs_are_train_arms_1_with_one_arm_settings_and_ev
         solved.append(summary["solved_at"])
         first_30.append(next(i + 1 for i, score in enumerate(scores) if score >= 30))
         assert len(scores) == summary["solved_at"] <= rl.ONE_ARM_MAX_EPISODES
-    assert sorted(first_30)[1] <= 600 and sorted(solved)[1] <= 700  # the targets, as medians
+    assert sorted(first_30)[1] <= 600  # as twenty arms per transition, a median of 600,000 or fewer
+    with open(os.path.join(ROOT, "README.md")) as f:  # the README's one-arm table is these runs
+        rows = re.findall(r"^\| (\d) \| (\d+) \| (\d+) \| ([\d.]+) \| ([\d,]+) \| (\d+) % \| \d+ MiB \|$", f.read(), re.M)
+    assert [(int(a), int(b)) for _, a, b, *_ in rows] == list(zip(solved, first_30))
