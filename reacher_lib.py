@@ -4237,8 +4237,8 @@ def record_runs(runs: list[str], jobs: int = 2, notebooks: str = NOTEBOOKS, root
     recorder = _Recorder({run: _recorded_command(os.path.join(notebooks, run)) for run in runs}, notebooks, root, say)
     try:
         while recorder.pending or recorder.running:
-            while recorder.pending and len(recorder.running) < jobs:
-                recorder.start(recorder.pending.pop(0))
+            while len(recorder.running) < jobs and (run := recorder.next_ready()) is not None:
+                recorder.start(run)
             time.sleep(0.2)
             recorder.take_in_the_ended()
     finally:  # Ctrl-C or an error here: no run goes on without us
@@ -4256,8 +4256,20 @@ class _Recorder:
         self.commands, self.notebooks, self.root, self.say = commands, notebooks, root, say
         self.pending, self.running, self.made, self.failed = list(commands), {}, [], []
 
+    def _out(self, run: str) -> str:
+        return os.path.join(self.root, _output_folder(self.commands[run]))
+
+    def next_ready(self) -> str | None:
+        """Take the first waiting run whose output folder no running run writes to: two runs of one
+        command (one run recorded in two folders) are made one after the other."""
+        busy = {out for _, _, out, _ in self.running.values()}
+        run = next((run for run in self.pending if self._out(run) not in busy), None)
+        if run is not None:
+            self.pending.remove(run)
+        return run
+
     def start(self, run: str) -> None:
-        out = os.path.join(self.root, _output_folder(self.commands[run]))
+        out = self._out(run)
         os.makedirs(out, exist_ok=True)
         log = open(os.path.join(out, "record.log"), "w")
         process = subprocess.Popen([sys.executable, "reacher_lib.py", *self.commands[run]], cwd=self.root,
@@ -4511,7 +4523,7 @@ def _add_train_command(commands) -> None:
                            " machine and 2.7 times slower beside one busy process per core)")
     train_cmd.add_argument("--no-overlap", action="store_true", help="step the arms in this process, one thing at"
                            " a time, as the notebooks teach (default: the arms step in a second process while the"
-                           " agent learns; both are deterministic)")
+                           " agent learns; both make the same run from the same seed)")
     train_cmd.add_argument("--resume", metavar="DIR", help="continue the run in DIR from DIR/checkpoint.pt"
                            " (an interrupted or finished `train --out DIR`), with the run's own DDPGConfig, arms,"
                            " seed and --max-episodes; the replay buffer starts empty (checkpoints do not hold it)"

@@ -42,6 +42,17 @@ def test_a_recorded_run_is_made_again_by_its_own_command(tmp_path):
     assert "made again" in said[-1] and "not solved" in said[-1]
 
 
+def test_one_command_recorded_in_two_folders_is_made_for_each_one_after_the_other(tmp_path):
+    root, notebooks, folder = recorded(tmp_path, ONE_EPISODE)
+    twin = notebooks / "demo" / "twin"
+    shutil.copytree(folder, twin)
+    said = []
+    made = rl.record_runs(["demo/seed0", "demo/twin"], jobs=2, notebooks=str(notebooks), root=str(root), say=said.append)
+    assert made == ["demo/seed0", "demo/twin"]  # both write runs/demo: the second waits for the first
+    assert said[1].startswith("record: demo/seed0 made again") and said[2].startswith("record: demo/twin: ")
+    assert (folder / "scores.csv").read_text() == (twin / "scores.csv").read_text() != "recorded before\n"
+
+
 def test_a_failed_run_keeps_its_recorded_files_and_is_named(tmp_path):
     root, notebooks, folder = recorded(tmp_path, ONE_EPISODE + " --set gamma=2")
     with pytest.raises(RuntimeError, match="demo/seed0"):
@@ -59,7 +70,7 @@ def test_record_lists_every_recorded_run_of_the_notebooks_and_refuses_unknown_on
     rl.main(["record", "--list"])
     listed = capsys.readouterr().out.splitlines()
     assert any(line.startswith("default_runs/seed0: python reacher_lib.py train --seed 0") for line in listed)
-    assert sum(line.startswith("failure_modes/") for line in listed) == 27
+    assert sum(line.startswith("failure_modes/") for line in listed) == 30  # 27 and the default's 3
     assert sum(line.startswith("default_runs/") for line in listed) == 6
     with pytest.raises(SystemExit) as stop:
         rl.main(["record", "no_such_runs"])
