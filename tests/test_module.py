@@ -1,6 +1,7 @@
 """reacher_lib.py reads top to bottom, a section at a time, as its docstring promises."""
 
 import ast
+import functools
 import pathlib
 import re
 
@@ -11,10 +12,11 @@ TREE = ast.parse(SOURCE)
 LIBRARIES = {"pb", "torch", "np", "nn", "F", "sys", "os", "math", "ctypes", "gymnasium", "plt"}
 
 
-def section_starts() -> list[tuple[int, int]]:
+@functools.cache
+def section_starts() -> tuple[tuple[int, int], ...]:
     """(line, number) of each "# N. Title" banner."""
-    return [(i + 1, int(m.group(1))) for i, line in enumerate(SOURCE.splitlines())
-            if (m := re.match(r"# (\d+)\. ", line))]
+    return tuple((i + 1, int(m.group(1))) for i, line in enumerate(SOURCE.splitlines())
+                 if (m := re.match(r"# (\d+)\. ", line)))
 
 
 def section_of(line: int) -> int:
