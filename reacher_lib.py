@@ -39,6 +39,7 @@ import math
 import operator
 import os
 import pickle
+import platform
 import select
 import shutil
 import shlex
@@ -1459,7 +1460,7 @@ def _obs_scale(obs_scale, obs_size: int) -> torch.Tensor:
     return scale
 
 
-HIDDEN_SIZES = (128, 128)  # the default hidden layers of the actor and of the critic
+HIDDEN_SIZES = (64, 64)  # the default hidden layers of the actor and of the critic (the README: half the update of 128)
 
 
 def _start_network(network: nn.Module, obs_size: int, hidden, obs_scale, seed: int | None
@@ -2096,6 +2097,14 @@ class ScoreTracker:
         return len(self.episode_scores)
 
 
+#: The parts of each training episode's time that `train` records (`TrainingHistory.timings`, the
+#: `*_seconds` columns of scores.csv): the whole episode; the arms' physics (`env.step`, in whichever
+#: process steps them); this process acting, learning (ahead too) and storing; this process waiting
+#: for the worker's replies, and the worker waiting for requests (with its wait before the episode):
+#: the overlapped loop's, 0 in the sequential one.
+TIMED_PARTS = ("episode", "physics", "act", "learn", "store", "wait", "worker_idle")
+
+
 @dataclass
 class TrainingHistory:
     """What `train` did: one row per episode, and the totals."""
@@ -2130,22 +2139,42 @@ class TrainingHistory:
     """(episodes,): the mean, over the episode's updates, of the first critic's mean Q(s, a) of
     each sampled batch (NaN in an episode without updates): what the critic believes the
     transitions are worth, to set against the return the arms collect."""
+    timings: np.ndarray | None = None
+    """(episodes, len(TIMED_PARTS)): the seconds of each part of each episode (NaN where unknown)."""
 
     def write_csv(self, path: str | os.PathLike) -> None:
-        """One row per episode: its number, score, window mean, every arm's score, and the
-        episode's mean critic loss and mean Q."""
+        """One row per episode: its number, score, window mean, every arm's score, the episode's
+        mean critic loss and mean Q, and the seconds of each of its TIMED_PARTS."""
         n = len(self.episode_scores)
         losses = np.full(n, np.nan) if self.critic_losses is None else self.critic_losses
         mean_q = np.full(n, np.nan) if self.mean_q is None else self.mean_q
+        timings = np.full((n, len(TIMED_PARTS)), np.nan) if self.timings is None else self.timings
         with open(path, "w") as f:
             f.write("episode,score,window_mean," + ",".join(f"arm_{i}" for i in range(self.arm_scores.shape[1]))
-                    + ",critic_loss,mean_q\n")
-            for i, (row, score, mean, loss, q) in enumerate(zip(self.arm_scores, self.episode_scores,
-                                                                self.window_means, losses, mean_q)):
-                f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + f",{loss:.6g},{q:.6g}\n")
+                    + ",critic_loss,mean_q," + ",".join(f"{part}_seconds" for part in TIMED_PARTS) + "\n")
+            for i, (row, score, mean, loss, q, seconds) in enumerate(zip(self.arm_scores, self.episode_scores,
+                                                                         self.window_means, losses, mean_q, timings)):
+                f.write(f"{i + 1},{score:.4f},{mean:.4f}," + ",".join(f"{v:.2f}" for v in row) + f",{loss:.6g},{q:.6g},"
+                        + ",".join(f"{v:.4f}" for v in seconds) + "\n")
 
     def summary(self) -> dict:
-        """The run's totals as plain numbers, for `summary.json`."""
+        """The run's totals as plain numbers, for `summary.json`: with the timings, each part's
+        seconds, the time between episodes (checkpoints, the progress bar), and the two sides of the
+        run: this process's busy time (all but its waiting for the worker) and the physics' (the
+        worker's, all but its waiting; this process's physics in the sequential loop)."""
+        return {**self._totals(), **self._sides()}
+
+    def _sides(self) -> dict:
+        if self.timings is None or not len(self.timings) or np.isnan(self.timings).any():
+            return {}
+        total = dict(zip(TIMED_PARTS, self.timings.sum(axis=0)))
+        main = self.wall_seconds - total["wait"]
+        physics = self.wall_seconds - total["worker_idle"] if total["worker_idle"] else total["physics"]
+        return {**{f"{part}_seconds": round(float(total[part]), 1) for part in TIMED_PARTS[2:]},
+                "between_episodes_seconds": round(self.wall_seconds - float(total["episode"]), 1),
+                "main_busy_seconds": round(main, 1), "physics_busy_seconds": round(physics, 1)}
+
+    def _totals(self) -> dict:
         return {
             "solved_at": self.solved_at, "episodes": len(self.episode_scores),
             "final_window_mean": float(self.window_means[-1]) if len(self.window_means) else None,
@@ -2227,8 +2256,9 @@ def _env_worker() -> None:
     """The worker process (`EnvWorker`): makes the environment it is sent, then resets and steps it
     as the training process asks, reading requests from stdin and answering on stdout.
 
-    Every request gets one reply: ("ok", result, seconds spent in env.step so far) or ("error",
-    the exception, ...). It ends on "close" (replying with its generator) or when stdin closes.
+    Every request gets one reply: ("ok", result, (seconds in env.step so far, seconds waiting for
+    a request so far)) or ("error", the exception, ...). It ends on "close" (replying with its
+    generator) or when stdin closes.
     """
     inbox, outbox = 0, os.dup(1)
     os.dup2(2, 1)  # anything C code prints goes to stderr, not into the replies
@@ -2238,20 +2268,23 @@ def _env_worker() -> None:
         return
     env = ReacherEnv.__new__(ReacherEnv)
     env.__setstate__(state)
+    idle = 0.0
     with env:
         while True:
+            start = time.perf_counter()
             try:
                 command, value = _receive_message(inbox, spin_seconds=_SPIN_SECONDS)
             except EOFError:  # the training process has gone
                 return
+            idle += time.perf_counter() - start
             if command == "close":
-                return _send_message(outbox, ("ok", env.np_random, env.step_seconds))
+                return _send_message(outbox, ("ok", env.np_random, (env.step_seconds, idle)))
             try:
                 result = env.reset(seed=value)[0] if command == "reset" else env.step(value)[:4]
             except Exception as exc:  # noqa: BLE001 (raised again in the training process)
-                _send_message(outbox, ("error", exc, env.step_seconds))
+                _send_message(outbox, ("error", exc, (env.step_seconds, idle)))
             else:
-                _send_message(outbox, ("ok", result, env.step_seconds))
+                _send_message(outbox, ("ok", result, (env.step_seconds, idle)))
 
 
 class EnvWorker:
@@ -2281,6 +2314,8 @@ class EnvWorker:
         self.process = subprocess.Popen([sys.executable, "-c", code, here], stdin=subprocess.PIPE,
                                         stdout=subprocess.PIPE, bufsize=0, start_new_session=os.name == "posix")
         self.step_seconds = 0.0  # the worker's time in env.step: the physics' share of the run
+        self.idle_seconds = 0.0  # the worker's time waiting for a request: the run's time it had nothing to do
+        self.wait_seconds = 0.0  # this process's time waiting for the worker's replies
         self.np_random: np.random.Generator | None = None  # the copy's generator, once closed
         self._waiting = 0  # requests sent whose replies have not been read
         self._closed = False
@@ -2300,13 +2335,17 @@ class EnvWorker:
             self._waiting += 1
 
     def _receive(self):
+        start = time.perf_counter()
         try:
             with _ctrl_c_held():  # a message half read would leave its rest to be read as the next one's length
-                status, result, self.step_seconds = _receive_message(self.process.stdout.fileno(), _SPIN_SECONDS)
+                status, result, (self.step_seconds, self.idle_seconds) = _receive_message(
+                    self.process.stdout.fileno(), _SPIN_SECONDS)
                 self._waiting -= 1
         except (EOFError, ConnectionError, pickle.UnpicklingError):
             self._waiting = 0
             raise self._died() from None
+        finally:
+            self.wait_seconds += time.perf_counter() - start
         if status == "error":
             raise result
         return result
@@ -2377,10 +2416,10 @@ class EnvWorker:
 
 
 def _resume_run(checkpoint: str | os.PathLike | None, agent: DDPGAgent, tracker: ScoreTracker
-                ) -> tuple[list[np.ndarray], dict, list[float], list[float]]:
+                ) -> tuple[list[np.ndarray], dict, list[float], list[float], list[np.ndarray]]:
     """Load the training run in `checkpoint` into `agent` and `tracker`; return the run so far: its
-    arm scores per episode, its totals (wall and physics seconds, environment steps), and the mean
-    critic loss and Q of each episode."""
+    arm scores per episode, its totals (wall and physics seconds, environment steps), the mean
+    critic loss and Q of each episode, and each episode's timings."""
     if checkpoint is None:
         raise ValueError("resume=True needs the checkpoint to resume from")
     agent_state, before = _read_training_checkpoint(checkpoint)
@@ -2388,7 +2427,8 @@ def _resume_run(checkpoint: str | os.PathLike | None, agent: DDPGAgent, tracker:
     arm_rows = list(before.pop("arm_scores"))
     for row in arm_rows:
         tracker.add(row)
-    return arm_rows, before, list(before.pop("critic_losses")), list(before.pop("mean_q"))
+    return (arm_rows, before, list(before.pop("critic_losses")), list(before.pop("mean_q")),
+            list(before.pop("timings")))
 
 
 def _training_rollout(env: ReacherEnv, worker: EnvWorker | None, agent) -> Callable:
@@ -2399,16 +2439,36 @@ def _training_rollout(env: ReacherEnv, worker: EnvWorker | None, agent) -> Calla
     return functools.partial(worker.rollout, while_stepping=getattr(agent, "learn_ahead", None))
 
 
+def _clocks(agent: DDPGAgent, physics) -> np.ndarray:
+    """The running totals that an episode's TIMED_PARTS are differences of (acting and storing
+    are timed by `_train_episode` itself: 0 here)."""
+    return np.array([time.perf_counter(), physics.step_seconds, 0.0, agent.learn_seconds, 0.0,
+                     getattr(physics, "wait_seconds", 0.0), getattr(physics, "idle_seconds", 0.0)])
+
+
 def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: int,
-                   checkpoint: str | os.PathLike | None) -> tuple[np.ndarray, float, float]:
+                   checkpoint: str | os.PathLike | None, physics) -> tuple[np.ndarray, float, float, np.ndarray]:
     """One training episode (`number`, from 1): every step the arms act on the agent's noisy
     actions, and the agent stores the transitions and learns on its schedule. Returns the arms'
-    scores and the episode's mean critic loss and mean Q over its updates (NaN without updates).
+    scores, the episode's mean critic loss and mean Q over its updates (NaN without updates), and
+    the seconds of each of its TIMED_PARTS (`physics`: the env or worker that steps the arms).
     A NaN or inf loss raises a RuntimeError."""
+    before = _clocks(agent, physics)
+    acting = storing = 0.0
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        nonlocal acting
+        start = time.perf_counter()
+        actions = agent.act(obs)
+        acting += time.perf_counter() - start
+        return actions
+
     agent.reset()
     arm_scores, sums, learned = np.zeros(num_arms), np.zeros(2), 0
-    for step in episode(agent.act):
+    for step in episode(act):
+        start, learning = time.perf_counter(), agent.learn_seconds
         losses = agent.step(*step)
+        storing += time.perf_counter() - start - (agent.learn_seconds - learning)
         if losses is not None:
             if not all(math.isfinite(v) for v in losses.values()):
                 kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
@@ -2418,7 +2478,9 @@ def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: i
             learned += 1
         arm_scores += step.rewards
     critic_loss, mean_q = sums / learned if learned else (math.nan, math.nan)
-    return arm_scores, float(critic_loss), float(mean_q)
+    seconds = _clocks(agent, physics) - before
+    seconds[2], seconds[4] = acting, storing
+    return arm_scores, float(critic_loss), float(mean_q), seconds
 
 
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
@@ -2451,8 +2513,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     _check_choice(overlap, "overlap", (False, True))
     tracker = ScoreTracker(threshold, window)
     arm_rows, before, critic_losses, mean_q = [], {"wall_seconds": 0.0, "physics_seconds": 0.0, "env_steps": 0}, [], []
+    timings = []
     if resume:
-        arm_rows, before, critic_losses, mean_q = _resume_run(checkpoint, agent, tracker)
+        arm_rows, before, critic_losses, mean_q, timings = _resume_run(checkpoint, agent, tracker)
     worker = EnvWorker(env) if overlap else None
     threads = torch.get_num_threads()  # restored at the end
     torch.set_num_threads(torch_threads or learner_threads(overlap))
@@ -2466,7 +2529,8 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
                                before["wall_seconds"] + time.perf_counter() - start,
                                before["env_steps"] + agent.steps - steps_start, agent.updates, interrupted,
                                before["physics_seconds"] + physics.step_seconds - physics_start,
-                               tracker.window, _peak_memory_mib(), np.array(critic_losses), np.array(mean_q))
+                               tracker.window, _peak_memory_mib(), np.array(critic_losses), np.array(mean_q),
+                               np.array(timings).reshape(len(timings), len(TIMED_PARTS)))
 
     def save() -> None:
         if checkpoint is not None:
@@ -2475,7 +2539,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     bar = tqdm(total=max_episodes, initial=tracker.episodes, disable=not progress, unit="episode")
     try:
         while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
-            arm_scores, critic_loss, q = _train_episode(episode, agent, env.num_arms, tracker.episodes + 1, checkpoint)
+            arm_scores, critic_loss, q, seconds = _train_episode(episode, agent, env.num_arms, tracker.episodes + 1,
+                                                                 checkpoint, physics)
+            timings.append(seconds)
             critic_losses.append(critic_loss)
             mean_q.append(q)
             arm_rows.append(arm_scores)
@@ -2523,7 +2589,8 @@ def _write_training_checkpoint(path: str | os.PathLike, agent: DDPGAgent, histor
     _atomic_torch_save({**agent.state_dict(), "training": {
         "arm_scores": torch.as_tensor(history.arm_scores), "wall_seconds": history.wall_seconds,
         "physics_seconds": history.physics_seconds, "env_steps": history.env_steps,
-        "critic_losses": torch.as_tensor(history.critic_losses), "mean_q": torch.as_tensor(history.mean_q)}}, path)
+        "critic_losses": torch.as_tensor(history.critic_losses), "mean_q": torch.as_tensor(history.mean_q),
+        "timings": torch.as_tensor(history.timings)}}, path)
 
 
 def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
@@ -2533,8 +2600,9 @@ def _read_training_checkpoint(path: str | os.PathLike) -> tuple[dict, dict]:
         raise ValueError(f"{path} holds an agent, not a training run: nothing to resume")
     run = dict(state["training"])
     run["arm_scores"] = run["arm_scores"].numpy()
-    for name in ("critic_losses", "mean_q"):  # a checkpoint without them: unknown
-        run[name] = run[name].numpy() if name in run else np.full(len(run["arm_scores"]), np.nan)
+    episodes = len(run["arm_scores"])
+    for name, shape in (("critic_losses", episodes), ("mean_q", episodes), ("timings", (episodes, len(TIMED_PARTS)))):
+        run[name] = run[name].numpy() if name in run else np.full(shape, np.nan)  # a checkpoint without them: unknown
     return state, run
 
 
@@ -4044,6 +4112,28 @@ SHIPPED_CHECKPOINT = os.path.join(NOTEBOOKS if os.path.isdir(NOTEBOOKS) else MOD
 EVALUATION_SEED = 1000  # `evaluate` and `render` start here: seeds 0 to 999 are for training runs
 
 
+def machine() -> dict:
+    """What made a run, as its summary.json records it: the processor, its cores, the system and
+    the versions that compute the arithmetic. Another processor or version makes another run of the
+    same seed (its kernels differ in the last digits, which a hundred episodes amplify)."""
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    return {"cpu": cpu, "cores": os.cpu_count(), "system": f"{platform.system()} {platform.machine()}",
+            "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "pybullet": _distribution_version("pybullet", "pybullet-arm64")}
+
+
+def _distribution_version(*names: str) -> str | None:
+    """The installed version of the first of the distributions `names` that is installed."""
+    import importlib.metadata
+    for name in names:
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            return importlib.metadata.version(name)
+    return None
+
+
 def _command(*words: str) -> str:
     """The shell line that runs this module with `words`, each quoted as the shell needs."""
     return " ".join(["python reacher_lib.py", *map(shlex.quote, words)])
@@ -4092,7 +4182,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
     history.write_summary(os.path.join(out, "summary.json"), seed=seed, num_arms=arms, max_episodes=budget,
                           overlap=not args.no_overlap, config=dataclasses.asdict(config),
                           torch_threads=args.threads or learner_threads(not args.no_overlap), resumed=bool(args.resume),
-                          command=" ".join(["python reacher_lib.py", *args.argv]))
+                          command=" ".join(["python reacher_lib.py", *args.argv]), machine=machine())
     solved = f"solved at episode {history.solved_at}" if history.solved_at else "not solved"
     episodes = len(history.episode_scores)
     window = f", last {min(history.window, episodes)}-episode mean {history.window_means[-1]:.2f}" if episodes else ""
