@@ -1833,17 +1833,21 @@ class DDPGAgent:
         c = self.config
         return steps > c.warmup_steps and buffered >= c.batch_size and steps % self.learning_interval == 0
 
-    def learn_ahead(self) -> None:
+    def learn_ahead(self) -> bool:
         """The overlapped loop's head start (`EnvWorker.rollout`): while the arms take a step, do the
         updates that `step` will do once that step is stored, as far as their minibatches hold
         none of the transitions it will store (which are not there yet); `step` does the rest.
-        Every update, minibatch and draw is the one `step` alone makes: only the time differs."""
+        Every update, minibatch and draw is the one `step` alone makes: only the time differs.
+
+        Returns True when acting on the coming observation needs nothing that storing the step
+        does: its updates are all done and the warm-up is over (`act` then decides as it would
+        after `step`), so the loop may send the arms their next actions first."""
         c, self._ahead = self.config, None
         if type(self.buffer) is not ReplayBuffer:  # a buffer of one's own: `step` does the learning
-            return
+            return False
         slots, buffered = self.buffer.next_slots(self.num_arms if self.n_step_returns.returns_next() else 0)
         if not self._learns_at(self.steps + 1, buffered):
-            return
+            return self.steps >= c.warmup_steps
         start, done, index, losses = time.perf_counter(), 0, None, None
         while done < c.learn_times:
             index = self.buffer.draw(c.batch_size, buffered)
@@ -1852,6 +1856,7 @@ class DDPGAgent:
             losses, index, done = self.learn(self.buffer.gather(index)), None, done + 1
         self._ahead = (self.steps + 1, done, index, losses)
         self.learn_seconds += time.perf_counter() - start
+        return done == c.learn_times
 
     # -- one update, in its named parts ----------------------------------------------------------
 
@@ -2099,10 +2104,10 @@ class ScoreTracker:
 
 #: The parts of each training episode's time that `train` records (`TrainingHistory.timings`, the
 #: `*_seconds` columns of scores.csv): the whole episode; the arms' physics (`env.step`, in whichever
-#: process steps them); this process acting, learning (ahead too) and storing; this process waiting
-#: for the worker's replies, and the worker waiting for requests (with its wait before the episode):
-#: the overlapped loop's, 0 in the sequential one.
-TIMED_PARTS = ("episode", "physics", "act", "learn", "store", "wait", "worker_idle")
+#: process steps them); this process acting, learning (ahead too) and storing; and the overlapped
+#: loop's (0 in the sequential one): this process sending the worker its requests and waiting for
+#: the replies, and the worker waiting for requests (with its wait before the episode).
+TIMED_PARTS = ("episode", "physics", "act", "learn", "store", "send", "wait", "worker_idle")
 
 
 @dataclass
@@ -2315,6 +2320,7 @@ class EnvWorker:
                                         stdout=subprocess.PIPE, bufsize=0, start_new_session=os.name == "posix")
         self.step_seconds = 0.0  # the worker's time in env.step: the physics' share of the run
         self.idle_seconds = 0.0  # the worker's time waiting for a request: the run's time it had nothing to do
+        self.send_seconds = 0.0  # this process's time sending requests
         self.wait_seconds = 0.0  # this process's time waiting for the worker's replies
         self.np_random: np.random.Generator | None = None  # the copy's generator, once closed
         self._waiting = 0  # requests sent whose replies have not been read
@@ -2330,9 +2336,11 @@ class EnvWorker:
     def _send(self, command: str, value=None) -> None:
         if self._closed:
             raise RuntimeError("this EnvWorker is closed")
+        start = time.perf_counter()
         with _ctrl_c_held():  # a message half written would leave the worker waiting for its rest
             self._write((command, value))
             self._waiting += 1
+        self.send_seconds += time.perf_counter() - start
 
     def _receive(self):
         start = time.perf_counter()
@@ -2370,19 +2378,29 @@ class EnvWorker:
         return self._receive()
 
     def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
-                while_stepping: Callable[[], object] | None = None) -> Iterator[Transition]:
+                while_stepping: Callable[[], bool] | None = None) -> Iterator[Transition]:
         """One episode as `rollout` yields it, step for step, calling `while_stepping()` (`train`:
-        the agent's `learn_ahead`) while each step's physics runs in the worker."""
+        the agent's `learn_ahead`) while each step's physics runs in the worker. When that returns
+        True, the arms get their next actions before the step is yielded, so that they move while
+        the caller stores it: `policy` must then need nothing of what the caller does with the step."""
         obs = self.reset(seed)
+        actions = policy(obs)
+        self.step_async(actions)
         while True:
-            actions = policy(obs)
-            self.step_async(actions)
-            if while_stepping is not None:
-                while_stepping()
+            early = while_stepping() if while_stepping is not None else False
             next_obs, rewards, terminated, truncated = self.step_wait()
-            yield Transition(obs, actions, rewards, next_obs, terminated, truncated)
+            step = Transition(obs, actions, rewards, next_obs, terminated, truncated)
             if (terminated | truncated).all():
+                yield step
                 return
+            if early:  # the next step under way first, then this one to the caller
+                actions = policy(next_obs)
+                self.step_async(actions)
+                yield step
+            else:
+                yield step
+                actions = policy(next_obs)
+                self.step_async(actions)
             obs = next_obs
 
     def close(self) -> None:
@@ -2443,7 +2461,7 @@ def _clocks(agent: DDPGAgent, physics) -> np.ndarray:
     """The running totals that an episode's TIMED_PARTS are differences of (acting and storing
     are timed by `_train_episode` itself: 0 here)."""
     return np.array([time.perf_counter(), physics.step_seconds, 0.0, agent.learn_seconds, 0.0,
-                     getattr(physics, "wait_seconds", 0.0), getattr(physics, "idle_seconds", 0.0)])
+                     *(getattr(physics, name, 0.0) for name in ("send_seconds", "wait_seconds", "idle_seconds"))])
 
 
 def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: int,
@@ -4444,21 +4462,38 @@ def _run_benchmarks(args: argparse.Namespace) -> dict:
 def bench_summary(result: dict, notebooks: str = NOTEBOOKS) -> dict:
     """What the speed of a solve is judged by, from `bench`'s parts: the environment against bare
     PyBullet (and the floor of reading the joints), the learner's updates a second on one and on two
-    torch threads, the updates a solve of the default (the median of the recorded default runs,
-    notebooks/default_runs, or None), and 100 episodes' projected minutes in each loop."""
-    recorded = []
+    torch threads and one update's milliseconds on one, and 100 episodes' projected minutes in each
+    loop; and from the recorded default runs (notebooks/default_runs, None without them): the
+    updates a solve (their median), each loop's minutes, the overlapped run's time over the
+    sequential one of the same seed, and over the larger of its two sides (the physics' busy time
+    and this process's, as its summary.json has them). Medians over the seeds."""
+    runs = {}
     for run in recorded_runs(notebooks) if os.path.isdir(notebooks) else []:
         if run.startswith("default_runs" + os.sep):
             with open(os.path.join(notebooks, run, "summary.json")) as f:
-                recorded.append(json.load(f)["updates"])
+                summary = json.load(f)
+            runs[summary.get("overlap", False), summary.get("seed")] = summary
+
+    def median(values: list) -> float | None:
+        return float(np.median(values)) if values else None
+
+    pairs = [(runs[True, seed], runs[False, seed]) for overlap, seed in runs if overlap and (False, seed) in runs]
+    sides = [r["wall_seconds"] / max(r["main_busy_seconds"], r["physics_busy_seconds"])
+             for (overlap, _), r in runs.items() if overlap and "main_busy_seconds" in r]
     loops = result["loops"]
     return {"env_over_bare": result["environment"]["env_over_bare"],
             "read_over_bare": result["environment"]["read_over_bare"],
             "updates_per_second": {f"{count} thread{'s' * (count != '1')}": learner["updates_per_second"]
                                    for count, learner in result["learner_threads"].items()},
-            "updates_per_solve": float(np.median(recorded)) if recorded else None,
+            "update_ms_1_thread": 1e3 / result["learner_threads"]["1"]["updates_per_second"],
             "minutes_for_100_episodes": {loop: loops[f"{loop}_minutes_for_100_episodes"]
-                                         for loop in ("overlapped", "sequential")}}
+                                         for loop in ("overlapped", "sequential")},
+            "recorded_default_runs": {
+                "updates_per_solve": median([r["updates"] for r in runs.values()]),
+                "minutes": {loop: median([r["wall_seconds"] / 60 for (overlap, _), r in runs.items() if overlap == flag])
+                            for loop, flag in (("overlapped", True), ("sequential", False))},
+                "overlapped_over_sequential": median([o["wall_seconds"] / q["wall_seconds"] for o, q in pairs]),
+                "overlapped_over_its_larger_side": median(sides)}}
 
 
 def _print_bench(result: dict, repeats: int) -> None:
@@ -4500,12 +4535,19 @@ def _print_bench(result: dict, repeats: int) -> None:
               f"   {row['arm_steps_per_second']:11.0f}")
     summary = result["summary"]
     rates = ", ".join(f"{rate:.0f} on {threads}" for threads, rate in summary["updates_per_second"].items())
-    solve = summary["updates_per_solve"]
     print(f"summary: the environment {summary['env_over_bare']:.2f}x bare PyBullet (reading the joints"
-          f" {summary['read_over_bare']:.2f}x); updates/s {rates};"
-          f" {'unknown' if solve is None else f'{solve:,.0f}'} updates a solve (the recorded default runs);"
-          f" 100 episodes {summary['minutes_for_100_episodes']['overlapped']:.1f} min overlapped,"
+          f" {summary['read_over_bare']:.2f}x); updates/s {rates} ({summary['update_ms_1_thread']:.2f} ms an update"
+          f" on 1); 100 episodes {summary['minutes_for_100_episodes']['overlapped']:.1f} min overlapped,"
           f" {summary['minutes_for_100_episodes']['sequential']:.1f} sequential")
+    recorded = summary["recorded_default_runs"]
+    if recorded["updates_per_solve"] is not None:
+        def figure(value, form: str) -> str:
+            return "unknown" if value is None else format(value, form)
+        print(f"the recorded default runs (medians): {recorded['updates_per_solve']:,.0f} updates a solve;"
+              f" {figure(recorded['minutes']['overlapped'], '.2f')} min overlapped,"
+              f" {figure(recorded['minutes']['sequential'], '.2f')} sequential; overlapped over sequential"
+              f" {figure(recorded['overlapped_over_sequential'], '.2f')}, over its larger side"
+              f" {figure(recorded['overlapped_over_its_larger_side'], '.2f')}")
 
 
 def _cmd_bench(args: argparse.Namespace) -> None:

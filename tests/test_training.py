@@ -101,9 +101,29 @@ def test_train_keeps_each_episodes_critic_loss_and_mean_q(tmp_path):
         assert history.critic_losses[episode - 1] == pytest.approx(np.mean([u["critic_loss"] for u in updates]))
         assert history.mean_q[episode - 1] == pytest.approx(np.mean([u["mean_q"] for u in updates]))
     history.write_csv(tmp_path / "scores.csv")
-    rows = (tmp_path / "scores.csv").read_text().splitlines()
-    assert rows[0].endswith(",critic_loss,mean_q") and rows[1].endswith(",nan,nan")
-    assert float(rows[3].split(",")[-1]) == pytest.approx(history.mean_q[2], rel=1e-5)
+    rows = [row.split(",") for row in (tmp_path / "scores.csv").read_text().splitlines()]
+    loss, q = rows[0].index("critic_loss"), rows[0].index("mean_q")
+    assert q == loss + 1 and rows[1][loss:q + 1] == ["nan", "nan"]
+    assert float(rows[3][q]) == pytest.approx(history.mean_q[2], rel=1e-5)
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_train_times_each_part_of_each_episode_and_the_runs_two_sides(tmp_path, overlap):
+    env, agent = quick_setup(seed=1, warmup_steps=50)  # the first episode is the warm-up
+    history = rl.train(env, agent, max_episodes=3, window=100, progress=False, overlap=overlap)
+    t = dict(zip(rl.TIMED_PARTS, history.timings.T))
+    assert history.timings.shape == (3, len(rl.TIMED_PARTS)) and (history.timings >= 0).all()
+    assert t["episode"].sum() <= history.wall_seconds
+    assert (t["act"] + t["learn"] + t["store"] + t["send"] + t["wait"] <= t["episode"] * 1.001).all()
+    assert t["learn"][0] == 0 < t["learn"][1]  # the warm-up learns nothing
+    assert t["physics"].sum() == pytest.approx(history.physics_seconds)
+    assert all((t[part].sum() > 0) == overlap for part in ("send", "wait", "worker_idle"))
+    summary = history.summary()
+    assert summary["main_busy_seconds"] == pytest.approx(history.wall_seconds - t["wait"].sum(), abs=0.06)
+    assert 0 < summary["physics_busy_seconds"] <= summary["main_busy_seconds"] + summary["wait_seconds"] + 0.06
+    history.write_csv(tmp_path / "scores.csv")
+    header = (tmp_path / "scores.csv").read_text().splitlines()[0].split(",")
+    assert header[-len(rl.TIMED_PARTS):] == [f"{part}_seconds" for part in rl.TIMED_PARTS]
 
 
 def test_train_is_reproducible_from_the_seeds():
@@ -393,18 +413,26 @@ def test_learner_benchmark_runs_on_the_threads_asked_for_and_gives_them_back():
     assert torch.get_num_threads() == threads
 
 
-def test_bench_summary_takes_the_figures_a_solve_is_judged_by_and_the_recorded_updates(tmp_path):
+def test_bench_summary_takes_the_figures_a_solve_is_judged_by_and_the_recorded_runs(tmp_path):
     result = {"environment": {"env_over_bare": 3.5, "read_over_bare": 1.4},
-              "learner_threads": {"1": {"updates_per_second": 150.0}, "2": {"updates_per_second": 240.0}},
+              "learner_threads": {"1": {"updates_per_second": 400.0}, "2": {"updates_per_second": 500.0}},
               "loops": {"overlapped_minutes_for_100_episodes": 4.0, "sequential_minutes_for_100_episodes": 5.0}}
-    for seed, updates in enumerate((53_000, 52_000, 54_000)):
-        folder = tmp_path / "default_runs" / f"seed{seed}"
+    runs = {"seed0": (False, 0, 53_000, 300.0), "seed1": (False, 1, 52_000, 330.0), "seed2": (False, 2, 54_000, 360.0),
+            "overlapped_seed0": (True, 0, 53_000, 240.0), "overlapped_seed1": (True, 1, 52_000, 231.0)}
+    for name, (overlap, seed, updates, wall) in runs.items():
+        folder = tmp_path / "default_runs" / name
         folder.mkdir(parents=True)
-        (folder / "summary.json").write_text(json.dumps({"updates": updates, "command": "python reacher_lib.py train"}))
-    assert rl.bench_summary(result, notebooks=str(tmp_path)) == {
-        "env_over_bare": 3.5, "read_over_bare": 1.4, "updates_per_second": {"1 thread": 150.0, "2 threads": 240.0},
-        "updates_per_solve": 53_000.0, "minutes_for_100_episodes": {"overlapped": 4.0, "sequential": 5.0}}
-    assert rl.bench_summary(result, notebooks=str(tmp_path / "none"))["updates_per_solve"] is None
+        (folder / "summary.json").write_text(json.dumps({
+            "updates": updates, "overlap": overlap, "seed": seed, "wall_seconds": wall, "command": "python reacher_lib.py train",
+            "main_busy_seconds": wall / 1.2, "physics_busy_seconds": wall / 1.5}))
+    summary = rl.bench_summary(result, notebooks=str(tmp_path))
+    assert summary == {
+        "env_over_bare": 3.5, "read_over_bare": 1.4, "updates_per_second": {"1 thread": 400.0, "2 threads": 500.0},
+        "update_ms_1_thread": 2.5, "minutes_for_100_episodes": {"overlapped": 4.0, "sequential": 5.0},
+        "recorded_default_runs": {"updates_per_solve": 53_000.0, "minutes": {"overlapped": 3.925, "sequential": 5.5},
+                                  "overlapped_over_sequential": pytest.approx(0.75), "overlapped_over_its_larger_side": 1.2}}
+    none = rl.bench_summary(result, notebooks=str(tmp_path / "none"))["recorded_default_runs"]
+    assert none["updates_per_solve"] is None and none["overlapped_over_sequential"] is None
 
 
 def test_scaling_benchmark_has_a_row_per_arm_count_and_plots():
