@@ -1460,7 +1460,7 @@ def _obs_scale(obs_scale, obs_size: int) -> torch.Tensor:
     return scale
 
 
-HIDDEN_SIZES = (64, 64)  # the default hidden layers of the actor and of the critic (the README: half the update of 128)
+HIDDEN_SIZES = (128, 128)  # the default hidden layers of the actor and of the critic
 
 
 def _start_network(network: nn.Module, obs_size: int, hidden, obs_scale, seed: int | None

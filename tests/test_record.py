@@ -70,8 +70,8 @@ def test_record_lists_every_recorded_run_of_the_notebooks_and_refuses_unknown_on
     rl.main(["record", "--list"])
     listed = capsys.readouterr().out.splitlines()
     assert any(line.startswith("default_runs/seed0: python reacher_lib.py train --seed 0") for line in listed)
-    assert sum(line.startswith("failure_modes/") for line in listed) == 30  # 27 and the default's 3
-    assert sum(line.startswith("default_runs/") for line in listed) == 6
+    assert sum(line.startswith("failure_modes/") for line in listed) == 27  # 9 settings, 3 seeds each
+    assert sum(line.startswith("default_runs/") for line in listed) == 8  # seeds 0-4 sequential, 0-2 overlapped
     with pytest.raises(SystemExit) as stop:
         rl.main(["record", "no_such_runs"])
     assert stop.value.code == 2 and "see `record --list`" in capsys.readouterr().err
