@@ -82,7 +82,7 @@ def test_the_readme_results_table_is_what_the_recorded_default_runs_hold():
         readme = f.read()
     rows = re.findall(r"^\| (\d) \| (sequential|overlapped) \| (\d+) \| (\d+) \| ([\d.]+) \| ([\d,]+) \| (\d+) MiB \|$",
                       readme, re.MULTILINE)
-    assert len(rows) == 6, "the README's results table has a row for each seed and loop"
+    assert len(rows) == 8, "the README's results table has a row for each recorded default run"
     for seed, loop, solved_at, first30, minutes, updates, memory in rows:
         folder = os.path.join(rl.NOTEBOOKS, "default_runs", f"seed{seed}" if loop == "sequential" else f"overlapped_seed{seed}")
         with open(os.path.join(folder, "summary.json")) as f:
