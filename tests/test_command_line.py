@@ -91,7 +91,8 @@ def test_bench_names_each_part_on_stderr_as_it_runs_and_sums_them_up(monkeypatch
     assert sorted(result) == sorted([*measured, "learner_threads", "summary"])
     assert result["summary"]["env_over_bare"] == 2.5 and result["summary"]["updates_per_second"] == {
         "1 thread": 200.0, "2 threads": 200.0}
-    assert result["summary"]["updates_per_solve"] > 0  # the recorded default runs'
+    recorded = result["summary"]["recorded_default_runs"]
+    assert recorded["updates_per_solve"] > 0 and 0 < recorded["overlapped_over_sequential"] < 1.5  # the recorded default runs'
     for name in [*measured, "learner_threads"]:
         assert f"bench: {name}" in err
     assert "6/6" in err
