@@ -50,7 +50,9 @@ def test_one_command_recorded_in_two_folders_is_made_for_each_one_after_the_othe
     made = rl.record_runs(["demo/seed0", "demo/twin"], jobs=2, notebooks=str(notebooks), root=str(root), say=said.append)
     assert made == ["demo/seed0", "demo/twin"]  # both write runs/demo: the second waits for the first
     assert said[1].startswith("record: demo/seed0 made again") and said[2].startswith("record: demo/twin: ")
-    assert (folder / "scores.csv").read_text() == (twin / "scores.csv").read_text() != "recorded before\n"
+    def scores(path):  # the run's numbers, without the seconds its episodes took
+        return [row.split(",")[:-len(rl.TIMED_PARTS)] for row in path.read_text().splitlines()]
+    assert scores(folder / "scores.csv") == scores(twin / "scores.csv") and len(scores(folder / "scores.csv")) == 2
 
 
 def test_a_failed_run_keeps_its_recorded_files_and_is_named(tmp_path):
