@@ -50,7 +50,9 @@ def test_one_command_recorded_in_two_folders_is_made_for_each_one_after_the_othe
     made = rl.record_runs(["demo/seed0", "demo/twin"], jobs=2, notebooks=str(notebooks), root=str(root), say=said.append)
     assert made == ["demo/seed0", "demo/twin"]  # both write runs/demo: the second waits for the first
     assert said[1].startswith("record: demo/seed0 made again") and said[2].startswith("record: demo/twin: ")
-    assert (folder / "scores.csv").read_text() == (twin / "scores.csv").read_text() != "recorded before\n"
+    def scores(path):  # the run's numbers, without the seconds its episodes took
+        return [row.split(",")[:-len(rl.TIMED_PARTS)] for row in path.read_text().splitlines()]
+    assert scores(folder / "scores.csv") == scores(twin / "scores.csv") and len(scores(folder / "scores.csv")) == 2
 
 
 def test_a_failed_run_keeps_its_recorded_files_and_is_named(tmp_path):
@@ -70,8 +72,8 @@ def test_record_lists_every_recorded_run_of_the_notebooks_and_refuses_unknown_on
     rl.main(["record", "--list"])
     listed = capsys.readouterr().out.splitlines()
     assert any(line.startswith("default_runs/seed0: python reacher_lib.py train --seed 0") for line in listed)
-    assert sum(line.startswith("failure_modes/") for line in listed) == 30  # 27 and the default's 3
-    assert sum(line.startswith("default_runs/") for line in listed) == 6
+    assert sum(line.startswith("failure_modes/") for line in listed) == 27  # 9 settings, 3 seeds each
+    assert sum(line.startswith("default_runs/") for line in listed) == 8  # seeds 0-4 sequential, 0-2 overlapped
     with pytest.raises(SystemExit) as stop:
         rl.main(["record", "no_such_runs"])
     assert stop.value.code == 2 and "see `record --list`" in capsys.readouterr().err
@@ -82,7 +84,7 @@ def test_the_readme_results_table_is_what_the_recorded_default_runs_hold():
         readme = f.read()
     rows = re.findall(r"^\| (\d) \| (sequential|overlapped) \| (\d+) \| (\d+) \| ([\d.]+) \| ([\d,]+) \| (\d+) MiB \|$",
                       readme, re.MULTILINE)
-    assert len(rows) == 6, "the README's results table has a row for each seed and loop"
+    assert len(rows) == 8, "the README's results table has a row for each recorded default run"
     for seed, loop, solved_at, first30, minutes, updates, memory in rows:
         folder = os.path.join(rl.NOTEBOOKS, "default_runs", f"seed{seed}" if loop == "sequential" else f"overlapped_seed{seed}")
         with open(os.path.join(folder, "summary.json")) as f:
