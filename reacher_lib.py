@@ -2457,10 +2457,10 @@ def _training_rollout(env: ReacherEnv, worker: EnvWorker | None, agent) -> Calla
     return functools.partial(worker.rollout, while_stepping=getattr(agent, "learn_ahead", None))
 
 
-def _clocks(agent: DDPGAgent, physics) -> np.ndarray:
-    """The running totals that an episode's TIMED_PARTS are differences of (acting and storing
-    are timed by `_train_episode` itself: 0 here)."""
-    return np.array([time.perf_counter(), physics.step_seconds, 0.0, agent.learn_seconds, 0.0,
+def _clocks(agent: DDPGAgent, physics, acting: float = 0.0, storing: float = 0.0) -> np.ndarray:
+    """The running totals whose differences over an episode are its TIMED_PARTS (acting and
+    storing, which `_train_episode` times itself, as given)."""
+    return np.array([time.perf_counter(), physics.step_seconds, acting, agent.learn_seconds, storing,
                      *(getattr(physics, name, 0.0) for name in ("send_seconds", "wait_seconds", "idle_seconds"))])
 
 
@@ -2496,9 +2496,7 @@ def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: i
             learned += 1
         arm_scores += step.rewards
     critic_loss, mean_q = sums / learned if learned else (math.nan, math.nan)
-    seconds = _clocks(agent, physics) - before
-    seconds[2], seconds[4] = acting, storing
-    return arm_scores, float(critic_loss), float(mean_q), seconds
+    return arm_scores, float(critic_loss), float(mean_q), _clocks(agent, physics, acting, storing) - before
 
 
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
