@@ -2173,11 +2173,11 @@ class TrainingHistory:
         if self.timings is None or not len(self.timings) or np.isnan(self.timings).any():
             return {}
         total = dict(zip(TIMED_PARTS, self.timings.sum(axis=0)))
-        main = self.wall_seconds - total["wait"]
+        learner = self.wall_seconds - total["wait"]
         physics = self.wall_seconds - total["worker_idle"] if total["worker_idle"] else total["physics"]
         return {**{f"{part}_seconds": round(float(total[part]), 1) for part in TIMED_PARTS[2:]},
                 "between_episodes_seconds": round(self.wall_seconds - float(total["episode"]), 1),
-                "main_busy_seconds": round(main, 1), "physics_busy_seconds": round(physics, 1)}
+                "main_busy_seconds": round(learner, 1), "physics_busy_seconds": round(physics, 1)}
 
     def _totals(self) -> dict:
         return {
