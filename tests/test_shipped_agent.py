@@ -189,7 +189,7 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["num_arms"] == 1 and summary["episodes"] == 2 and summary["updates"] > 0
     header = (tmp_path / "scores.csv").read_text().splitlines()[0]
-    assert header == "episode,score,window_mean,arm_0,critic_loss,mean_q"
+    assert header == "episode,score,window_mean,arm_0,critic_loss,mean_q," + ",".join(f"{part}_seconds" for part in rl.TIMED_PARTS)
     assert rl.DDPGAgent.from_checkpoint(tmp_path / "agent.pt").num_arms == 1
     assert summary["overlap"] is True
     # one arm trains with ONE_ARM_SETTINGS unless told otherwise, and a --set goes on top of them
