@@ -810,7 +810,7 @@ def _action_torques(actions: np.ndarray) -> np.ndarray:
     return pushes
 
 
-# -- PhysX's step, in its order (REACHER_REFERENCE.md, "How PhysX steps a body") ----------------
+# -- PhysX's step, in its order (PhysX 3.4's DyBodyCoreIntegrator.h: how it steps a body) --------
 #
 # A body's motion is a (4, 3, n) array of row blocks, as J's rows: the upper segment's velocity v
 # (of its centre of mass) and turn w (its angular velocity), then the forearm's; world axes, one
