@@ -656,28 +656,26 @@ class ReacherEnv:
 
     def render(self, width: int = 640, height: int = 480, arm: int | None = 0) -> np.ndarray:
         """An RGB image (height, width, 3) uint8 from PyBullet's software renderer: arm `arm` (the
-        first by default) framed large, and all the arms small in the top right corner; with
-        `arm=None`, all the arms alone.
+        first by default) close up, with the three arms beside and behind it in the grid and the
+        rest further off; with `arm=None`, all the arms from afar.
 
         Segments are orange, hands blue; a goal is red while its hand is outside it and turns green
-        while the hand is in it, as the original's goals did.
+        while the hand is in it, as the original's goals did; a dark ring marks each goal's path.
         """
         self._check_open()
         self._place_goals()
-        centre = (self._shoulders.min(axis=0) + self._shoulders.max(axis=0)) / 2 + [0, 0, -5]
-        extent = float(np.ptp(self._shoulders[:, :2], axis=0).max()) + 2 * ARM_SPACING
-        overview = dict(target=centre, distance=1.05 * extent, yaw=20, pitch=-50)
         if arm is None:
-            return self._camera(width, height, **overview)
+            centre = (self._shoulders.min(axis=0) + self._shoulders.max(axis=0)) / 2 + [0, 0, -5]
+            extent = float(np.ptp(self._shoulders[:, :2], axis=0).max()) + 2 * ARM_SPACING
+            return self._camera(width, height, target=centre, distance=1.05 * extent, yaw=20, pitch=-50)
         if isinstance(arm, bool) or not isinstance(arm, (int, np.integer)) or not 0 <= arm < self.num_arms:
             raise ValueError(f"arm must be None or an arm's number from 0 to {self.num_arms - 1}, got {arm!r}")
-        # the arm's reach: the goal's ring (radius 8, 1 below the shoulder) and the hand, 13 below at rest
-        image = self._camera(width, height, target=self._shoulders[arm] + [0, 0, -4], distance=30, yaw=-45, pitch=-30)
-        if self.num_arms > 1 and width >= 96 and height >= 72:
-            w, h, gap = width // 3, height // 3, max(2, width // 160)
-            image[gap:gap + h + 2, width - w - gap - 2:width - gap] = 40  # a dark frame around the overview
-            image[gap + 1:gap + 1 + h, width - w - gap - 1:width - gap - 1] = self._camera(w, h, **overview)
-        return image
+        cols = math.ceil(math.sqrt(self.num_arms))  # the grid of _build_scene
+        block = [a for a in (arm, arm + 1, arm + cols, arm + cols + 1)  # the arm and its neighbours in the grid
+                 if a < self.num_arms and a % cols - arm % cols in (0, 1)]
+        middle = self._shoulders[block].mean(axis=0)
+        target = middle + 0.2 * (self._shoulders[arm] - middle) + [0, 0, -6]  # a little toward the arm, mid-reach
+        return self._camera(width, height, target=target, distance=58 if len(block) > 1 else 34, yaw=-45, pitch=-42)
 
     def _camera(self, width: int, height: int, target, distance: float, yaw: float, pitch: float) -> np.ndarray:
         c = self._client
@@ -713,6 +711,14 @@ class ReacherEnv:
         self._goal_bodies = [pb.createMultiBody(baseMass=0, baseVisualShapeIndex=goal_vis,
                                                 basePosition=shoulder.tolist(), physicsClientId=c)
                              for shoulder in self._shoulders]
+        angles = np.linspace(0, 2 * np.pi, 64, endpoint=False)  # each goal's path: a thin flat ring
+        rim = [[r * np.cos(a), r * np.sin(a), 0.0] for a in angles for r in (GOAL_ORBIT_RADIUS - 0.2, GOAL_ORBIT_RADIUS + 0.2)]
+        quads = [(2 * i, 2 * i + 1, (2 * i + 3) % 128, (2 * i + 2) % 128) for i in range(64)]
+        ring_vis = pb.createVisualShape(pb.GEOM_MESH, vertices=rim, rgbaColor=[0.2, 0.2, 0.2, 1], physicsClientId=c,
+                                        indices=[i for a, b, d, e in quads for i in (a, b, d, a, d, e, a, d, b, a, e, d)])
+        for shoulder in self._shoulders:
+            pb.createMultiBody(baseMass=0, baseVisualShapeIndex=ring_vis, physicsClientId=c,
+                               basePosition=(shoulder + [0, 0, GOAL_HEIGHT]).tolist())
         low, high = self._shoulders.min(axis=0), self._shoulders.max(axis=0)
         half = (high - low) / 2 + ARM_SPACING / 2
         floor = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[half[0], half[1], 0.1],
@@ -1621,7 +1627,7 @@ class DDPGConfig:
     """Batch normalisation after the first layer of both networks (and every hidden layer of the actor)."""
     critic_layer_norm: bool = False
     """Layer normalisation after each of the critic's hidden layers (DroQ's critic), which steadies a
-    critic that takes many updates per transition (the README's one-arm candidates)."""
+    critic that takes many updates per transition (the one-arm candidates of notebooks/REFERENCE.md)."""
     noise: str = "ou"
     """Exploration noise: 'ou' (Ornstein-Uhlenbeck), 'gaussian', or 'course' (the course code's
     drifting OU noise, `CourseOUNoise`: only to see what its defect does)."""
@@ -1710,7 +1716,7 @@ class DDPGConfig:
 #: twenty arms (0.97 an episode of 20 arms is 0.9985 an episode of one), and an update every 20
 #: steps: one per 20 transitions, never slowing down (a seed that learns late still gets them).
 #: More updates per transition learn slower from one arm's transitions, and fewer learn slower
-#: too. The README's one-arm section has the measurements.
+#: too. The one-arm section of notebooks/REFERENCE.md has the measurements.
 ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None}
 
@@ -2661,16 +2667,65 @@ class CheckFailed(AssertionError):
         return [*header, *entries, f"{type(self).__name__}: {self}"]
 
 
-def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]]) -> None:
-    """Run an exercise's checks in order; each returns None when right, else what is wrong.
+def _library_own(answer):
+    """This module's own function, class or method that `answer` is (bound or not) or, for a class,
+    builds on; None for the learner's own."""
+    answer = getattr(answer, "__func__", answer)
+    for candidate in answer.__mro__[:-1] if isinstance(answer, type) else (answer,):
+        if __name__ != "__main__" and getattr(candidate, "__module__", None) == __name__:
+            return candidate
+    return None
+
+
+class _LibraryCalled(BaseException):
+    """Raised inside a learner's answer that called the library function it was asked to write (a
+    BaseException, so that no `except Exception` on the way, the learner's or a checker's, stops it)."""
+
+
+@contextlib.contextmanager
+def _without_the_library(*names: str):
+    """While the learner's answer runs, the library's own functions and methods that the exercise
+    asks them to write (`names` such as "td_target" or "DDPGAgent.critic_loss") raise _LibraryCalled,
+    so that a one-line wrapper around them is refused, not passed."""
+    def refusal(name):
+        def refused(*args, **kwargs):
+            raise _LibraryCalled(name)
+        return refused
+
+    module = sys.modules[__name__]
+    places = [(getattr(module, name.split(".")[0]) if "." in name else module, name.split(".")[-1], name)
+              for name in names]
+    saved = [(owner, attr, getattr(owner, attr)) for owner, attr, _ in places]
+    try:
+        for owner, attr, name in places:
+            setattr(owner, attr, refusal(name))
+        yield
+    finally:
+        for owner, attr, value in saved:
+            setattr(owner, attr, value)
+
+
+def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]], answer=None,
+              library: tuple[str, ...] = ()) -> None:
+    """Run an exercise's checks in order on the learner's `answer`; each returns None when right,
+    else what is wrong.
 
     Raises CheckFailed (an AssertionError) on the first wrong answer, saying in words what is
     wrong; prints one line when everything is right. A blank left by `python reacher_lib.py
-    exercises` (its `raise NotImplementedError`) is "not written yet", said once.
+    exercises` (its `raise NotImplementedError`) is "not written yet", said once. The library's
+    own function in place of the answer is refused before any check runs, and an answer that calls
+    one of `library` (the library's versions of what the exercise writes) while a check runs.
     """
+    own, given = _library_own(answer), getattr(answer, "__func__", answer)
+    if own is not None:
+        raise CheckFailed(f"{name}: that is `reacher_lib`'s own {own.__qualname__}; write yours" if own is given else
+                          f"{name}: {given.__qualname__} builds on `reacher_lib`'s own {own.__qualname__}; write yours")
     for what, check in checks:
         try:
-            problem = check()
+            with _without_the_library(*library):
+                problem = check()
+        except _LibraryCalled as called:
+            raise CheckFailed(f"{name}: your answer calls `reacher_lib`'s own {called}; write yours") from None
         except AssertionError:
             raise
         except NotImplementedError as exc:
@@ -2727,6 +2782,9 @@ def check_replay_buffer(buffer_class: type) -> None:
                     " only from the len() rows that hold transitions, not from the whole capacity")
         if len(set(rewards.astype(int).tolist())) < 35:
             return "sampling 2000 times from 40 stored transitions missed some: draw uniformly from all of them"
+        draws = [len(set(np.asarray(buffer.sample(40).rewards).astype(int).tolist())) for _ in range(10)]
+        if min(draws) == 40:  # with replacement, 40 draws from 40 rows repeat some (all differ once in 10^16)
+            return "sample(40) from 40 rows drew every row once, ten times: draw with replacement (rng.integers)"
         return None
 
     def batch_shape() -> str | None:
@@ -2758,7 +2816,8 @@ def check_replay_buffer(buffer_class: type) -> None:
 
     _exercise("check_replay_buffer", [("counting", counts), ("sampling while it fills", filling),
                                       ("wrapping around", wraps), ("the sampled batch", batch_shape),
-                                      ("sampling too many", too_many), ("seeding", seeded)])
+                                      ("sampling too many", too_many), ("seeding", seeded)], buffer_class,
+              ("ReplayBuffer.add", "ReplayBuffer.sample"))
 
 
 def check_ou_step(ou_step: Callable) -> None:
@@ -2823,7 +2882,7 @@ def check_ou_step(ou_step: Callable) -> None:
 
     _exercise("check_ou_step", [("the pull toward mu", pull), ("a mu other than 0", toward_mu),
                                 ("fresh noise every step", fresh), ("the noise", statistics),
-                                ("drawing from rng", from_rng)])
+                                ("drawing from rng", from_rng)], ou_step, ("OUNoise.sample",))
 
 
 def _n_step_target(r: torch.Tensor, done: torch.Tensor, q: torch.Tensor, gamma, discount_rewards: bool = True,
@@ -2920,7 +2979,7 @@ def check_td_target(fn: Callable) -> None:
         ("three steps, each transition's own discount", case(
             window, [[0, 0, 0], [0, 1, 0], [0, 0, 0], [0, 0, 0]], torch.tensor([0.9, 0.5, 0.8, 0.99]),
             "n = 3, gamma a (4,) tensor")),
-    ])
+    ], fn, ("td_target",))
 
 
 def check_soft_update(fn: Callable) -> None:
@@ -2958,15 +3017,17 @@ def check_soft_update(fn: Callable) -> None:
     def in_place() -> str | None:
         local, target = nets()
         params = list(target.parameters())
+        storage = [p.data_ptr() for p in params]
         fn(local, target, 0.5)
-        if any(a is not b for a, b in zip(params, target.parameters())):
+        if any(a is not b for a, b in zip(params, target.parameters())) or storage != [p.data_ptr() for p in params]:
             return "the target's parameters were replaced by new tensors: update them in place (p.copy_ or p.lerp_)"
         if any(p.grad_fn is not None or not p.requires_grad for p in target.parameters()):
             return "the target's parameters now carry autograd history: do the update inside torch.no_grad()"
         return None
 
     _exercise("check_soft_update", [("tau = 0.1", formula(0.1)), ("tau = 1 (a copy)", formula(1.0)),
-                                    ("tau = 0 (no change)", formula(0.0)), ("in place, no gradients", in_place)])
+                                    ("tau = 0 (no change)", formula(0.0)), ("in place, no gradients", in_place)], fn,
+              ("soft_update", "hard_update"))
 
 
 def _loss_exercise_agent(action_l2: float = 0.0) -> tuple[DDPGAgent, Batch]:
@@ -3070,9 +3131,9 @@ def check_critic_loss(fn: Callable) -> None:
         if _parameters_changed(networks, before):
             return "computing the loss changed the networks' weights: return the loss, `learn` does the optimiser's step"
         return _matching(float(loss.detach()), want, mistakes,
-                         "each term: q = agent.critics[0](batch.obs, batch.actions).squeeze(1), (B,); next_q from"
-                         " the target networks, (B,); y = batch.rewards + batch.discounts * (1 - batch.terminated) *"
-                         " next_q, (B,); the loss ((q - y) ** 2).mean()")
+                         "each term against the formula: Q(s, a) of the critic being trained on the stored actions,"
+                         " squeezed to (B,); y from the target networks with each transition's discount and"
+                         " (1 - terminated), without gradient; the mean of the squared differences")
 
     def gradients() -> str | None:
         for m in networks:
@@ -3087,7 +3148,8 @@ def check_critic_loss(fn: Callable) -> None:
             m.zero_grad(set_to_none=True)
         return None
 
-    _exercise("check_critic_loss", [("the loss on a real batch", value), ("where the gradients go", gradients)])
+    _exercise("check_critic_loss", [("the loss on a real batch", value), ("where the gradients go", gradients)], fn,
+              ("DDPGAgent.critic_loss",))
 
 
 def check_actor_loss(fn: Callable) -> None:
@@ -3144,9 +3206,9 @@ def check_actor_loss(fn: Callable) -> None:
                 return ("the actor's loss sent gradients into the critic (backward() was called on it): return the"
                         " loss and let `learn` take gradients for the actor's weights only")
             return _matching(float(loss.detach()), want, mistakes,
-                             "each term: actions = agent.actor_local(batch.obs), (B, 4); q = agent.critics[0]"
-                             "(batch.obs, actions), (B, 1); the loss -q.mean() + agent.config.action_l2 *"
-                             " (actions ** 2).mean()")
+                             "each term against the formula: the actor's own actions for the batch's states; the"
+                             " trained critic's Q of them; minus its mean, plus action_l2 times the mean of the"
+                             " squared actions")
         return value
 
     plain_agent, batch = _loss_exercise_agent()
@@ -3161,7 +3223,7 @@ def check_actor_loss(fn: Callable) -> None:
 
     _exercise("check_actor_loss", [("the loss of plain DDPG (action_l2 = 0)", loss_on(plain_agent, batch)),
                                    ("the loss with the penalty on the actions", loss_on(penalised_agent, batch)),
-                                   ("the actor's gradient", gradients)])
+                                   ("the actor's gradient", gradients)], fn, ("DDPGAgent.actor_loss",))
 
 
 # -- `check_learn`: the DDPG update, and the classic mistakes in it, each by name -----------------
@@ -3315,7 +3377,7 @@ def check_learn(fn: Callable) -> None:
                 " (zero_grad, backward, clip, step), then the actor's (zero_grad, backward, step), then"
                 " agent.update_targets()")
 
-    _exercise("check_learn", [("one update on a real batch", result)])
+    _exercise("check_learn", [("one update on a real batch", result)], fn, ("DDPGAgent.learn",))
 
 
 def check_capstone(agent: DDPGAgent, scores, td_target: Callable) -> None:
@@ -3386,7 +3448,7 @@ def check_capstone(agent: DDPGAgent, scores, td_target: Callable) -> None:
         return None
 
     _exercise("check_capstone", [("the pieces are yours", yours), ("no terminal transitions", never_terminal),
-                                 ("your TD target in the critic's loss", own_td_target), ("it learned", learned)])
+                                 ("your TD target in the critic's loss", own_td_target), ("it learned", learned)], td_target)
 
 
 # ---------------------------------------------------------------------------
@@ -3424,7 +3486,7 @@ def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLV
 
 
 def record_episode(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
-                   steps: int | None = None, every: int = 5, width: int = 640, height: int = 480) -> dict:
+                   steps: int | None = None, every: int = 5, width: int = 560, height: int = 350) -> dict:
     """Run one episode (or its first `steps`); return rendered frames (one each `every` steps)
     and, per step, hand and goal positions relative to their shoulders, each (steps, num_arms, 3)."""
     every = _check_positive_int(every, "every")
@@ -4037,9 +4099,30 @@ SHIPPED_IMPORT = 'sys.path.insert(0, "..")'
 LEARNER_IMPORT = 'sys.path.insert(0, ".")  # reacher_lib.py lives in this folder'
 
 
-def blank_solutions(source: str) -> str:
+#: What a written answer's cell says in the learner's copy
+ANSWER_STUB = "*Your answer here.*"
+
+
+#: The learner's folder's front page (the package's README speaks of the clone, its answers included)
+LEARNER_README = """# DDPG on the 20-arm Reacher: your course
+
+Open `00_start_here.ipynb` (`jupyter lab 00_start_here.ipynb`) and go through the notebooks in
+order. Each answer you write is a `raise NotImplementedError("not written yet: ...")` saying what
+to write; the checker in the cell below it says what is right and what is wrong. A written
+question's answer goes where it says *Your answer here.*
+
+Install what the notebooks need once, in a virtual environment of Python 3.11; on Linux without a
+GPU, first `pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu` (the
+default torch there is a CUDA build of several GB); then `pip install -r requirements.txt`.
+`reacher_lib.py`, beside the notebooks, is the library they import; `REFERENCE.md` has the task
+in full and every command (`python reacher_lib.py train`, `evaluate`, `render`, ...).
+"""
+
+
+def blank_solutions(source: str, markdown: bool = False) -> str:
     """`source` with each solution between SOLUTION_MARKERS replaced by a `raise NotImplementedError`
-    that says what to write: the comment line just above the solution's first marker, if any."""
+    that says what to write: the comment line just above the solution's first marker, if any. In a
+    markdown cell (`markdown=True`, a written answer) the solution becomes ANSWER_STUB."""
     begin, end = SOLUTION_MARKERS
     lines, out, inside = source.split("\n"), [], False
     for number, line in enumerate(lines, 1):
@@ -4050,7 +4133,7 @@ def blank_solutions(source: str) -> str:
             above = out[-1].strip() if out else ""
             hint = above.lstrip("# ").rstrip() if above.startswith("#") else "this part"
             indent = line[:len(line) - len(line.lstrip())]
-            out.append(f"{indent}raise NotImplementedError({f'{NOT_WRITTEN}: {hint}'!r})")
+            out.append(ANSWER_STUB if markdown else f"{indent}raise NotImplementedError({f'{NOT_WRITTEN}: {hint}'!r})")
         elif line.strip() == end:
             if not inside:
                 raise ValueError(f"line {number}: {end} without {begin}")
@@ -4074,7 +4157,7 @@ def _import_from_here(source: str) -> str:
 def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEBOOKS) -> list[str]:
     """Write the learner's folder `out`, which runs wherever it is moved, zipped or handed out:
     every notebook of `notebooks`, importing a copy of this reacher_lib.py that lies beside them (with
-    requirements.txt and the README, if they lie beside this one); in those that hold solutions the solutions are
+    requirements.txt, and LEARNER_README as its README.md); in those that hold solutions the solutions are
     blanked (`blank_solutions`) and the outputs cleared, the others keep their outputs to read; and
     the pictures and data the notebooks open (the shipped agent, the GIF, the recorded runs), so
     that every link between them works. Returns the paths of the notebooks with exercises."""
@@ -4082,7 +4165,7 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
     written = []
     for name in sorted(os.listdir(notebooks)):
         source_path = os.path.join(notebooks, name)
-        if name.startswith(".") or name == "__pycache__":
+        if name.startswith(".") or name in ("__pycache__", "runs"):  # runs/: what running the notebooks wrote
             continue
         if not name.endswith(".ipynb"):  # the notebooks' pictures and data
             if os.path.isdir(source_path):
@@ -4095,9 +4178,11 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
         cells = notebook["cells"]
         exercises = any(SOLUTION_MARKERS[0] in "".join(cell["source"]) for cell in cells if cell["cell_type"] == "code")
         for cell in cells:
+            source = "".join(cell["source"])
+            if cell["cell_type"] == "markdown" and SOLUTION_MARKERS[0] in source:  # a written question's answer
+                cell["source"] = blank_solutions(source, markdown=True).splitlines(keepends=True)
             if cell["cell_type"] != "code":
                 continue
-            source = "".join(cell["source"])
             if exercises:
                 source = blank_solutions(source)
                 cell["outputs"], cell["execution_count"] = [], None
@@ -4109,9 +4194,10 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
         if exercises:
             written.append(path)
     shutil.copyfile(os.path.abspath(__file__), os.path.join(out, "reacher_lib.py"))  # the name the notebooks import
-    for beside in ("requirements.txt", "README.md"):  # what to install, and the guide the notebooks quote
-        if os.path.isfile(os.path.join(MODULE_FOLDER, beside)):
-            shutil.copy2(os.path.join(MODULE_FOLDER, beside), out)
+    if os.path.isfile(os.path.join(MODULE_FOLDER, "requirements.txt")):  # what to install
+        shutil.copy2(os.path.join(MODULE_FOLDER, "requirements.txt"), out)
+    with open(os.path.join(out, "README.md"), "w") as f:
+        f.write(LEARNER_README)
     return written
 
 
@@ -4640,7 +4726,7 @@ def _add_train_command(commands) -> None:
     train_cmd.add_argument("--arms", type=_arm_count, metavar="N",
                            help=f"arms to train on, 1 to {MAX_TRAINING_ARMS} (default: {NUM_ARMS}); the solve"
                            " criterion is the same: 100 episodes of the mean over arms. One arm learns with"
-                           f" ONE_ARM_SETTINGS, as if given {one_arm} (the README's one-arm results); a --set of"
+                           f" ONE_ARM_SETTINGS, as if given {one_arm} (notebooks/REFERENCE.md, one arm); a --set of"
                            " yours goes on top")
     train_cmd.add_argument("--out", default="runs/train", metavar="DIR", help="folder for checkpoint.pt, agent.pt,"
                            " scores.csv, scores.png and summary.json (default: %(default)s)")

@@ -36,9 +36,9 @@ def test_every_option_has_help_that_gives_its_default():
             assert "default" in text or action.required, (name, action.dest, text)
 
 
-def test_the_readme_command_table_names_every_option_and_the_baselines_default():
-    readme = (ROOT / "README.md").read_text()
-    rows = {line.split("`")[1].split()[0]: line for line in readme.splitlines() if line.startswith("| `")}
+def test_the_reference_s_command_table_names_every_option_and_the_baselines_default():
+    reference = (ROOT / "notebooks" / "REFERENCE.md").read_text()
+    rows = {line.split("`")[1].split()[0]: line for line in reference.splitlines() if line.startswith("| `")}
     for name, command in commands().items():
         options = [o for a in command._actions if not isinstance(a, argparse._HelpAction) for o in a.option_strings
                    if o.startswith("--")]

@@ -210,17 +210,21 @@ def test_render_is_an_rgb_picture_showing_the_goals_red_until_a_hand_is_in(env):
         env.render(arm=20)
 
 
-def test_render_frames_one_arm_large_with_all_of_them_small_in_a_corner(env):
+def test_render_frames_an_arm_and_its_neighbours_close_with_each_goal_s_path():
+    env = rl.ReacherEnv(20, seed=0)
     env.reset(seed=9)
     image = env.render()
     assert image.shape == (480, 640, 3)
-    inset = image[4:4 + 160 + 2, 640 - 213 - 4 - 2:640 - 4]  # a third of each side, 4 pixels in
-    assert (inset[0] == 40).all() and (inset[:, 0] == 40).all()  # the overview's frame
+
     def orange(picture):  # the share of the pixels that show a segment
         r, g, b = (picture[..., i].astype(int) for i in range(3))
         return ((r > 120) & (r > g + 40) & (g > b + 30)).mean()
 
-    assert orange(image) > 0.01 and orange(image) > 4 * orange(env.render(arm=None))  # the framed arm is large
+    assert orange(image) > 0.01 and orange(image) > 3 * orange(env.render(arm=None))  # the framed arms are large
+    ring = (image.max(axis=2) < 70).mean()  # the dark rings of the goals' paths
+    assert 0.005 < ring < 0.1
+    assert orange(env.render(arm=19)) > 0.005  # the last arm, at the grid's corner, is framed too
+    env.close()
 
 
 def test_nothing_from_pybullets_c_code_reaches_the_output():

@@ -10,7 +10,43 @@ import reacher_lib as rl
 # -- replay buffer -----------------------------------------------------------------------------
 
 
-class NoWrapBuffer(rl.ReplayBuffer):
+class ReferenceBuffer:
+    """A right answer, written as a learner writes it (the library's own ReplayBuffer is refused)."""
+
+    def __init__(self, capacity, obs_size, action_size, seed=None):
+        self.capacity, self._next, self._size = capacity, 0, 0
+        self.obs, self.next_obs = (np.zeros((capacity, obs_size), np.float32) for _ in range(2))
+        self.actions = np.zeros((capacity, action_size), np.float32)
+        self.rewards, self.terminated, self.discounts = (np.zeros(capacity, np.float32) for _ in range(3))
+        self._rng = np.random.default_rng(seed)
+
+    def __len__(self):
+        return self._size
+
+    def add(self, obs, actions, rewards, next_obs, terminated, discounts):
+        rows = (self._next + np.arange(len(obs))) % self.capacity
+        for name, values in zip(rl.Batch._fields, (obs, actions, rewards, next_obs, terminated, discounts)):
+            getattr(self, name)[rows] = values
+        self._next, self._size = (self._next + len(obs)) % self.capacity, min(self._size + len(obs), self.capacity)
+
+    def sample(self, batch_size):
+        if batch_size > len(self):
+            raise ValueError(f"cannot sample {batch_size} from {len(self)}")
+        rows = self._rng.integers(0, len(self), batch_size)
+        return rl.Batch(*(torch.from_numpy(getattr(self, name)[rows]) for name in rl.Batch._fields))
+
+
+class NoReplacementBuffer(ReferenceBuffer):
+    """Wrong: draws without replacement."""
+
+    def sample(self, batch_size):
+        if batch_size > len(self):
+            raise ValueError(f"cannot sample {batch_size} from {len(self)}")
+        rows = self._rng.choice(len(self), batch_size, replace=False)
+        return rl.Batch(*(torch.from_numpy(getattr(self, name)[rows]) for name in rl.Batch._fields))
+
+
+class NoWrapBuffer(ReferenceBuffer):
     """Wrong: stops storing once full instead of overwriting the oldest."""
 
     def add(self, obs, actions, rewards, next_obs, terminated, discounts):
@@ -19,7 +55,7 @@ class NoWrapBuffer(rl.ReplayBuffer):
             super().add(obs[:room], actions[:room], rewards[:room], next_obs[:room], terminated[:room], discounts[:room])
 
 
-class MixedRowsBuffer(rl.ReplayBuffer):
+class MixedRowsBuffer(ReferenceBuffer):
     """Wrong: draws a separate index for each field."""
 
     def sample(self, batch_size):
@@ -27,14 +63,14 @@ class MixedRowsBuffer(rl.ReplayBuffer):
         return batch._replace(rewards=batch.rewards[torch.randperm(batch_size)])
 
 
-class UnseededBuffer(rl.ReplayBuffer):
+class UnseededBuffer(ReferenceBuffer):
     """Wrong: ignores the seed."""
 
     def __init__(self, capacity, obs_size, action_size, seed=None):
         super().__init__(capacity, obs_size, action_size, seed=None)
 
 
-class OversamplingBuffer(rl.ReplayBuffer):
+class OversamplingBuffer(ReferenceBuffer):
     """Wrong: samples past what it holds (picks up the zeros of empty slots)."""
 
     def sample(self, batch_size):
@@ -43,7 +79,7 @@ class OversamplingBuffer(rl.ReplayBuffer):
                           (self.obs, self.actions, self.rewards, self.next_obs, self.terminated, self.discounts)))
 
 
-class NoRefusalBuffer(rl.ReplayBuffer):
+class NoRefusalBuffer(ReferenceBuffer):
     """Wrong: samples more than it holds without a word."""
 
     def sample(self, batch_size):
@@ -51,7 +87,7 @@ class NoRefusalBuffer(rl.ReplayBuffer):
         return rl.Batch(*(torch.from_numpy(getattr(self, name)[index]) for name in rl.Batch._fields))
 
 
-class BlankBuffer(rl.ReplayBuffer):
+class BlankBuffer(ReferenceBuffer):
     """A blank of `python reacher_lib.py exercises`."""
 
     def add(self, *transition):
@@ -59,8 +95,42 @@ class BlankBuffer(rl.ReplayBuffer):
 
 
 def test_replay_buffer_checker_passes_the_reference(capsys):
-    rl.check_replay_buffer(rl.ReplayBuffer)
+    rl.check_replay_buffer(ReferenceBuffer)
     assert "all 6 checks passed" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("checker, own", [
+    (rl.check_replay_buffer, rl.ReplayBuffer), (rl.check_td_target, rl.td_target),
+    (rl.check_soft_update, rl.soft_update), (rl.check_critic_loss, rl.DDPGAgent.critic_loss),
+    (rl.check_actor_loss, rl.DDPGAgent.actor_loss), (rl.check_learn, rl.DDPGAgent.learn)])
+def test_a_checker_refuses_the_library_s_own_answer_in_one_line(checker, own):
+    with pytest.raises(rl.CheckFailed) as refused:
+        checker(own)
+    assert str(refused.value) == f"{checker.__name__}: that is `reacher_lib`'s own {own.__qualname__}; write yours"
+    agent = rl.DDPGAgent(33, 4, 1, rl.DDPGConfig(buffer_size=100), seed=0)
+    with pytest.raises(rl.CheckFailed, match="check_learn: that is `reacher_lib`'s own DDPGAgent.learn; write yours"):
+        rl.check_learn(agent.learn)  # bound to an agent, still the library's
+    with pytest.raises(rl.CheckFailed, match="check_capstone: that is `reacher_lib`'s own td_target; write yours"):
+        rl.check_capstone(agent, [0.1] * 6, rl.td_target)
+
+
+class BuiltOnTheLibrary(rl.ReplayBuffer):
+    pass
+
+
+@pytest.mark.parametrize("checker, wrapper, called", [
+    (rl.check_td_target, lambda r, q, d, g: rl.td_target(r, q, d, g), "td_target"),
+    (rl.check_soft_update, lambda local, target, tau: rl.soft_update(local, target, tau), "soft_update"),
+    (rl.check_critic_loss, lambda agent, batch: agent.critic_loss(batch), "DDPGAgent.critic_loss"),
+    (rl.check_actor_loss, lambda agent, batch: agent.actor_loss(batch), "DDPGAgent.actor_loss"),
+    (rl.check_learn, lambda agent, batch: agent.learn(batch), "DDPGAgent.learn")])
+def test_a_checker_refuses_an_answer_that_wraps_the_library_s_own(checker, wrapper, called):
+    with pytest.raises(rl.CheckFailed) as refused:
+        checker(wrapper)
+    assert str(refused.value) == f"{checker.__name__}: your answer calls `reacher_lib`'s own {called}; write yours"
+    assert rl.DDPGAgent.learn.__name__ == "learn" and rl.td_target.__name__ == "td_target"  # put back afterwards
+    with pytest.raises(rl.CheckFailed, match="BuiltOnTheLibrary builds on `reacher_lib`'s own ReplayBuffer; write yours"):
+        rl.check_replay_buffer(BuiltOnTheLibrary)
 
 
 @pytest.mark.parametrize("wrong, reason", [(NoWrapBuffer, "overwrite its oldest"),
@@ -68,6 +138,7 @@ def test_replay_buffer_checker_passes_the_reference(capsys):
                                            (UnseededBuffer, "same seed"),
                                            (OversamplingBuffer, "sampled an empty row.*not from the whole capacity"),
                                            (NoRefusalBuffer, "should raise ValueError"),
+                                           (NoReplacementBuffer, "draw with replacement"),
                                            (BlankBuffer, "not written yet: .*write the arms' rows")])
 def test_replay_buffer_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
@@ -233,7 +304,8 @@ def critic_loss_with(target_critic="critic_targets", target_actor="actor_target"
 
 def test_critic_loss_checker_passes_a_right_answer_and_the_library(capsys):
     rl.check_critic_loss(right_critic_loss)
-    rl.check_critic_loss(lambda agent, batch: agent.critic_loss(batch))
+    library = rl.DDPGAgent.critic_loss  # called as a function: the checker refuses the method itself
+    rl.check_critic_loss(lambda agent, batch: library(agent, batch))
     assert capsys.readouterr().out.count("all 2 checks passed") == 2
 
 
@@ -281,7 +353,8 @@ def actor_loss_with_backward(agent, batch):
 
 def test_actor_loss_checker_passes_a_right_answer_and_the_library(capsys):
     rl.check_actor_loss(right_actor_loss)
-    rl.check_actor_loss(lambda agent, batch: agent.actor_loss(batch))
+    library = rl.DDPGAgent.actor_loss
+    rl.check_actor_loss(lambda agent, batch: library(agent, batch))
     assert capsys.readouterr().out.count("all 3 checks passed") == 2
 
 
@@ -403,14 +476,20 @@ def new_tensors(local, target, tau):
         setattr(module, attr, torch.nn.Parameter((tau * l + (1 - tau) * getattr(module, attr)).detach()))
 
 
-def test_soft_update_checker_passes_a_right_answer_and_the_library(capsys):
+def rebound_data(local, target, tau):
+    with torch.no_grad():
+        for t, l in zip(target.parameters(), local.parameters()):
+            t.data = tau * l + (1 - tau) * t  # a new tensor behind the same Parameter
+
+
+def test_soft_update_checker_passes_a_right_answer(capsys):
     rl.check_soft_update(right_soft_update)
-    rl.check_soft_update(rl.soft_update)
-    assert capsys.readouterr().out.count("all 4 checks passed") == 2
+    assert capsys.readouterr().out.count("all 4 checks passed") == 1
 
 
 @pytest.mark.parametrize("wrong, reason", [(swapped, "swapped"), (weights_swapped, "tau weighs"),
-                                           (without_no_grad, "no_grad"), (new_tensors, "in place")])
+                                           (without_no_grad, "no_grad"), (new_tensors, "in place"),
+                                           (rebound_data, "in place")])
 def test_soft_update_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
         rl.check_soft_update(wrong)
@@ -460,8 +539,10 @@ def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
             assert mine["cell_type"] == "markdown" or ("### BEGIN SOLUTION" not in text and not mine.get("outputs"))
             blanks += text.count("raise NotImplementedError('not written yet") + text.count('raise NotImplementedError("not written yet')
             # the solutions put back give the shipped notebook, which the suite runs under nbval
-            assert rl.blank_solutions(answer).replace('sys.path.insert(0, "..")  # reacher_lib.py lives one folder up',
-                                                      rl.LEARNER_IMPORT) == text
+            markdown = mine["cell_type"] == "markdown"
+            assert rl.blank_solutions(answer, markdown).replace(
+                'sys.path.insert(0, "..")  # reacher_lib.py lives one folder up', rl.LEARNER_IMPORT) == text
+            assert "Model answer" not in text and "### BEGIN SOLUTION" not in text
         assert blanks >= 1, name
         # run from anywhere, every blank stops its exercise with "not written yet", and nothing else fails
         notebook = nbformat.read(tmp_path / name, as_version=4)
@@ -494,7 +575,7 @@ def test_every_link_between_notebooks_works_in_both_folders(tmp_path):
     rl.write_exercises(tmp_path)
     for folder in (shipped, tmp_path):
         links = [(path.name, target) for path in sorted(folder.glob("*.ipynb")) for target in markdown_links(path)]
-        assert len(links) > 20, folder  # the "Next" links, 00's table, the pictures
+        assert len(links) > 15, folder  # the "Next" links, the references, the pictures
         missing = [(name, target) for name, target in links if not (folder / target).exists()]
         assert not missing, (folder, missing)
 
@@ -555,7 +636,8 @@ def learn_moving_the_actors_target_twice(agent, batch):
 
 def test_learn_checker_passes_a_right_answer_and_the_library(capsys):
     rl.check_learn(learn_with())
-    rl.check_learn(lambda agent, batch: agent.learn(batch))
+    library = rl.DDPGAgent.learn
+    rl.check_learn(lambda agent, batch: library(agent, batch))
     assert capsys.readouterr().out.count("check_learn: the check passed") == 2
 
 
@@ -576,3 +658,56 @@ def test_learn_checker_passes_a_right_answer_and_the_library(capsys):
 def test_learn_checker_names_what_is_wrong(wrong, reason):
     with pytest.raises(AssertionError, match=reason):
         rl.check_learn(wrong)
+
+
+def nbgrader_cells():
+    """(notebook, index, cell, its nbgrader metadata or None) for every cell of the shipped notebooks."""
+    import json
+    import pathlib
+
+    for path in sorted((pathlib.Path(rl.NOTEBOOKS)).glob("*.ipynb")):
+        for index, cell in enumerate(json.loads(path.read_text())["cells"]):
+            yield path.name, index, cell, cell["metadata"].get("nbgrader")
+
+
+def test_the_nbgrader_metadata_marks_every_solution_the_exercises_blank_and_every_checker_as_a_graded_test():
+    """A teacher's `nbgrader generate_assignment` blanks what `exercises` blanks, and `nbgrader autograde`
+    gives each checker's points: every cell with solution markers is an nbgrader solution cell (a code
+    answer, or a written answer graded by hand), every checker call is a locked test cell with points,
+    right after the answer it checks, and the grade ids are unique."""
+    import re
+
+    ids, previous = [], None
+    for name, index, cell, grader in nbgrader_cells():
+        source, where = "".join(cell["source"]), (name, index)
+        marked = rl.SOLUTION_MARKERS[0] in (line.strip() for line in source.splitlines())  # whole marker lines
+        assert marked == bool(grader and grader["solution"]), where
+        assert marked or "BEGIN SOLUTION" not in source, where  # nbgrader would take any mention as a solution
+        if grader:
+            assert grader["schema_version"] == 3 and re.fullmatch(r"\d\d_\w+", grader["grade_id"]), where
+            ids.append(grader["grade_id"])
+        if marked and cell["cell_type"] == "markdown":  # a written question's answer, graded by hand
+            assert grader["grade"] and grader["points"] > 0 and "Model answer" in source, where
+        elif marked and grader["grade"]:  # a written answer in code (09's ideas), graded by hand
+            assert grader["points"] > 0 and not grader["locked"] and "rl.check_" not in source, where
+        elif marked:
+            assert not grader["locked"] and "rl.check_" not in source, where
+        if cell["cell_type"] == "code" and "rl.check_" in source:
+            assert grader and grader["grade"] and grader["locked"] and grader["points"] > 0, where
+            assert all(line.startswith("rl.check_") for line in source.splitlines()), where
+            assert previous is not None and (previous[1]["solution"] or "check_capstone" in source), where
+        if cell["cell_type"] == "code":
+            previous = (where, grader or {"solution": False})
+    assert len(ids) == len(set(ids)) and len(ids) >= 20
+
+
+def test_every_blank_s_hint_is_a_line_of_prose_saying_what_to_write():
+    import re
+
+    for name, index, cell, _ in nbgrader_cells():
+        if cell["cell_type"] != "code":
+            continue
+        for line in rl.blank_solutions("".join(cell["source"])).splitlines():
+            hint = re.search(r"raise NotImplementedError\('not written yet: (.*)'\)", line)
+            if hint:
+                assert re.match(r"[a-z]", hint.group(1)) and not re.match(r"[\w.\[\]]+ = ", hint.group(1)), (name, index)

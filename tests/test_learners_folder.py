@@ -39,6 +39,8 @@ def test_a_moved_exercises_folder_runs_without_the_clone_it_came_from(tmp_path):
     for name in ("default_runs", "failure_modes", "one_arm_runs", "trained_agent.pt", "requirements.txt"):
         assert (folder / name).exists(), name
     assert str(clone) not in "".join(path.read_text() for path in folder.glob("*.ipynb"))
+    guide = (folder / "README.md").read_text()  # the learner's own front page: no links into the clone
+    assert "00_start_here.ipynb" in guide and "notebooks/" not in guide and "answers" not in guide
     # the first notebook, and one that reads recorded runs and agents, give their stored outputs there
     done = subprocess.run([sys.executable, "-m", "pytest", "--nbval", "--nbval-current-env", "-p", "no:cacheprovider",
                            "-q", "00_start_here.ipynb", "10_failure_modes.ipynb"], cwd=folder, capture_output=True,

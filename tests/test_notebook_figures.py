@@ -112,30 +112,47 @@ def test_a_figure_passes_only_where_an_output_prints_it():
     assert unshown(notebook("with 35 % at +-1", "35.9 % of actions")) == [(1, "35")]
 
 
-def test_the_readme_gives_each_notebook_the_run_time_that_notebook_00_prints():
+def test_the_reference_gives_each_notebook_the_run_time_that_notebook_00_prints():
     root = pathlib.Path(__file__).parent.parent
     printed = "".join("".join(o.get("text", "")) for c in json.loads((root / "notebooks" / "00_start_here.ipynb").read_text())["cells"]
                       for o in c.get("outputs", []))
     times = dict(re.findall(r"^(\d\d_\w+?)\s+(\d[\d.]* (?:min|s))$", printed, flags=re.M))
-    rows = re.findall(r"^\| \[\d\d · [^]]+\]\(notebooks/(\d\d_\w+)\.ipynb\) \|.*\|([^|]*)\|$", (root / "README.md").read_text(), flags=re.M)
+    rows = re.findall(r"^\| \[\d\d · [^]]+\]\((\d\d_\w+)\.ipynb\) \|([^|]*)\|$", (root / "notebooks" / "REFERENCE.md").read_text(),
+                      flags=re.M)
     assert len(rows) == len(NOTEBOOKS) and len(times) == len(NOTEBOOKS) - 1
     assert {stem: time.strip() for stem, time in rows if not stem.startswith("00")} == times
 
 
+def test_the_readme_s_syllabus_lists_every_notebook_with_its_study_time():
+    rows = re.findall(r"^\| \[\d\d · [^]]+\]\(notebooks/(\d\d_\w+)\.ipynb\) \|.*\| (\d+) min \|$",
+                      (NOTEBOOKS[0].parent.parent / "README.md").read_text(), flags=re.M)
+    assert [stem for stem, _ in rows] == [path.stem for path in NOTEBOOKS]
+
+
+HISTORY = re.compile(r"dynamics [12]\b|earlier arm|today's arm|this version|last session|\bsessions?\b|not kept"
+                     r"|no longer (?:recorded|kept|holds?)|made again|were committed|used to be", re.I)
+
+
 def test_the_course_reads_in_short_cells_without_the_packages_history():
-    """A markdown cell says one thing (at most 3,000 characters, but for 00's one-page algorithm),
-    the course's prose stays within 62,000 characters, and it teaches the algorithm, not how the
+    """A markdown cell says one thing (at most 1,500 characters, but for 00's reference section),
+    the course's prose stays within 42,000 characters, and it teaches the algorithm, not how the
     package came to be."""
-    history = re.compile(r"dynamics [12]\b|earlier arm|today's arm|this version|last session", re.I)
     total, long_cells, narrating = 0, [], []
     for path in NOTEBOOKS:
         for index, cell in enumerate(json.loads(path.read_text())["cells"]):
             if cell["cell_type"] == "markdown":
                 text = "".join(cell["source"])
                 total += len(text)
-                if len(text) > 3000 and not path.name.startswith("00"):
+                if len(text) > 1500 and not text.startswith("## Reference"):
                     long_cells.append((path.name, index, len(text)))
-                narrating += [(path.name, index, m.group(0)) for m in history.finditer(text)]
+                narrating += [(path.name, index, m.group(0)) for m in HISTORY.finditer(text)]
     assert long_cells == [] and narrating == []
-    assert total <= 62_000, f"the notebooks' markdown holds {total:,} characters"
-    assert len((NOTEBOOKS[0].parent.parent / "README.md").read_text().splitlines()) <= 300
+    assert total <= 42_000, f"the notebooks' markdown holds {total:,} characters"
+
+
+def test_the_readme_is_a_front_page_and_no_guide_a_learner_opens_tells_the_package_s_history():
+    root = NOTEBOOKS[0].parent.parent
+    assert len((root / "README.md").read_text().splitlines()) <= 150
+    guides = [root / "README.md", *sorted((root / "notebooks").rglob("*.md"))]
+    narrating = [(path.name, m.group(0)) for path in guides for m in HISTORY.finditer(path.read_text())]
+    assert narrating == []

@@ -204,7 +204,7 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
 
 
 def test_the_recorded_one_arm_runs_are_train_arms_1_with_one_arm_settings_and_every_seed_solves():
-    # the README's one-arm results are what `train --arms 1` does today: its settings, its budget
+    # the reference's one-arm results are what `train --arms 1` does: its settings, its budget
     as_json = json.loads(json.dumps(dataclasses.asdict(rl.DDPGConfig(**rl.ONE_ARM_SETTINGS))))
     solved, first_30 = [], []
     for seed in (0, 1, 2):
@@ -220,6 +220,6 @@ def test_the_recorded_one_arm_runs_are_train_arms_1_with_one_arm_settings_and_ev
         first_30.append(next(i + 1 for i, score in enumerate(scores) if score >= 30))
         assert len(scores) == summary["solved_at"] <= rl.ONE_ARM_MAX_EPISODES
     assert sorted(first_30)[1] <= 600  # as twenty arms per transition, a median of 600,000 or fewer
-    with open(os.path.join(ROOT, "README.md")) as f:  # the README's one-arm table is these runs
+    with open(os.path.join(ROOT, "notebooks", "REFERENCE.md")) as f:  # the reference's one-arm table is these runs
         rows = re.findall(r"^\| (\d) \| (\d+) \| (\d+) \| ([\d.]+) \| ([\d,]+) \| (\d+) % \| \d+ MiB \|$", f.read(), re.M)
     assert [(int(a), int(b)) for _, a, b, *_ in rows] == list(zip(solved, first_30))
