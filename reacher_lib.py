@@ -4111,9 +4111,9 @@ order. Each answer you write is a `raise NotImplementedError("not written yet: .
 to write; the checker in the cell below it says what is right and what is wrong. A written
 question's answer goes where it says *Your answer here.*
 
-Install what the notebooks need once, in a virtual environment of Python 3.11; on Linux without a
-GPU, first `pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu` (the
-default torch there is a CUDA build of several GB); then `pip install -r requirements.txt`.
+Install what the notebooks need once, in a virtual environment of Python 3.11, 3.12 or 3.13, on
+Linux, macOS or Windows: `pip install -r requirements.txt` (a CPU torch and a pybullet wheel; the
+file says which each platform gets).
 `reacher_lib.py`, beside the notebooks, is the library they import; `REFERENCE.md` has the task
 in full and every command (`python reacher_lib.py train`, `evaluate`, `render`, ...).
 """
