@@ -34,6 +34,7 @@ import copy
 import ctypes
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import operator
@@ -1721,6 +1722,18 @@ ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None}
 
 
+class _Ahead(NamedTuple):
+    """What `DDPGAgent.learn_ahead` did for a coming `step`: its updates `done`, the minibatch `index`
+    drawn for the next one, the last update's `losses`, and an update whose critics have stepped
+    and whose actor has not (`half`: the batch, the critics' loss and the batch's mean Q)."""
+
+    step: int
+    done: int
+    index: np.ndarray | None
+    losses: dict[str, float] | None
+    half: tuple | None = None
+
+
 class DDPGAgent:
     """Deep Deterministic Policy Gradient for many arms that share one actor, one critic and one buffer.
 
@@ -1781,7 +1794,7 @@ class DDPGAgent:
         self.learn_seconds = 0.0  # time spent learning in `step`: a hook for timing
         self._last_actor_loss = 0.0
         self._batch_q: torch.Tensor | None = None  # the first critic's Q of the batch, set by critic_loss
-        self._ahead: tuple | None = None  # what `learn_ahead` did for the coming step
+        self._ahead: _Ahead | None = None  # what `learn_ahead` did for a coming step
 
     def reset(self) -> None:
         """Start an episode: set this episode's noise scale and learning interval, restart the noise."""
@@ -1790,6 +1803,9 @@ class DDPGAgent:
         self.learning_interval = self.config.learning_interval(self.episodes)
         self.noise.reset()
         self.n_step_returns.reset()
+        if self._ahead is not None and self._ahead.half is not None:
+            raise RuntimeError("an update was started ahead for a step of the episode that ended: learn_ahead(last=True)"
+                               " must say when the arms take an episode's last step")
         self._ahead = None
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
@@ -1827,7 +1843,9 @@ class DDPGAgent:
             return None
         start = time.perf_counter()
         ahead, self._ahead = self._ahead, None
-        done, index, losses = ahead[1:] if ahead is not None and ahead[0] == self.steps else (0, None, None)
+        done, index, losses = (0, None, None) if ahead is None or ahead.step != self.steps else ahead[1:4]
+        if ahead is not None and ahead.half is not None and ahead.step == self.steps:  # its critics stepped ahead
+            losses, done = self._learn_actor(*ahead.half), 1
         for _ in range(done, c.learn_times):
             losses = self.learn(self.buffer.sample(c.batch_size) if index is None else self.buffer.gather(index))
             index = None
@@ -1839,30 +1857,58 @@ class DDPGAgent:
         c = self.config
         return steps > c.warmup_steps and buffered >= c.batch_size and steps % self.learning_interval == 0
 
-    def learn_ahead(self) -> bool:
+    def learn_ahead(self, last: bool = True) -> bool:
         """The overlapped loop's head start (`EnvWorker.rollout`): while the arms take a step, do the
         updates that `step` will do once that step is stored, as far as their minibatches hold
         none of the transitions it will store (which are not there yet); `step` does the rest.
         Every update, minibatch and draw is the one `step` alone makes: only the time differs.
 
+        A step that learns nothing leaves its physics' time free: unless it is the episode's
+        `last`, it steps the critics of the next step's update there (its first half, if its
+        minibatch is already stored), and that step's physics runs beside the actor's half. The
+        critics are not used in acting, so the actions are those of the plain loop.
+
         Returns True when acting on the coming observation needs nothing that storing the step
         does: its updates are all done and the warm-up is over (`act` then decides as it would
         after `step`), so the loop may send the arms their next actions first."""
-        c, self._ahead = self.config, None
+        c, pending, self._ahead = self.config, self._ahead, None
         if type(self.buffer) is not ReplayBuffer:  # a buffer of one's own: `step` does the learning
             return False
-        slots, buffered = self.buffer.next_slots(self.num_arms if self.n_step_returns.returns_next() else 0)
-        if not self._learns_at(self.steps + 1, buffered):
+        coming, ready = self.steps + 1, self.n_step_returns.returns_next()
+        slots, buffered = self.buffer.next_slots(self.num_arms if ready else 0)
+        start = time.perf_counter()
+        if not self._learns_at(coming, buffered):
+            if not last and ready and c.learn_times == 1 and type(self).learn is DDPGAgent.learn:
+                self._ahead = self._critic_ahead(coming + 1)
+                if self._ahead is not None:
+                    self.learn_seconds += time.perf_counter() - start
             return self.steps >= c.warmup_steps
-        start, done, index, losses = time.perf_counter(), 0, None, None
+        done, index, losses = 0, None, None
+        if pending is not None and pending.step == coming:  # drawn, and perhaps half learnt, a step ago
+            index = pending.index
+            if pending.half is not None:
+                losses, done = self._learn_actor(*pending.half), 1
         while done < c.learn_times:
-            index = self.buffer.draw(c.batch_size, buffered)
+            index = self.buffer.draw(c.batch_size, buffered) if index is None else index
             if np.isin(index, slots).any():  # it needs the coming step: `step` learns from it
                 break
             losses, index, done = self.learn(self.buffer.gather(index)), None, done + 1
-        self._ahead = (self.steps + 1, done, index, losses)
+        self._ahead = _Ahead(coming, done, index, losses)
         self.learn_seconds += time.perf_counter() - start
         return done == c.learn_times
+
+    def _critic_ahead(self, then: int) -> "_Ahead | None":
+        """Two steps before step `then` is stored (the arms taking the step before it, in the same
+        episode): if `then` learns, draw its minibatch, and step the critics on it if its
+        transitions are all stored already (`learn_ahead`)."""
+        slots, buffered = self.buffer.next_slots(2 * self.num_arms)  # the two stores still to come
+        if not self._learns_at(then, buffered):
+            return None
+        index = self.buffer.draw(self.config.batch_size, buffered)
+        if np.isin(index, slots).any():
+            return _Ahead(then, 0, index, None)
+        batch = self.buffer.gather(index)
+        return _Ahead(then, 0, None, None, (batch, *self._learn_critic(batch)))
 
     # -- one update, in its named parts ----------------------------------------------------------
 
@@ -1907,7 +1953,10 @@ class DDPGAgent:
         The critics step on `critic_loss`; every `policy_delay` updates (1: every update) the actor
         steps on `actor_loss` and the targets follow (`update_targets`).
         """
-        c = self.config
+        return self._learn_actor(batch, *self._learn_critic(batch))
+
+    def _learn_critic(self, batch: Batch) -> tuple[torch.Tensor, float]:
+        """The update's first half: the critics' step. Returns their loss and the batch's mean Q."""
         self._batch_q = None
         critic_loss = self.critic_loss(batch)
         if self._batch_q is None:  # a critic_loss of one's own: ask the critic
@@ -1916,11 +1965,16 @@ class DDPGAgent:
         mean_q = self._batch_q.mean().item()  # what the critic believes of the batch, as CleanRL logs qf1_values
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
-        if c.grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._critic_params, c.grad_clip, foreach=True)
+        if self.config.grad_clip is not None:
+            nn.utils.clip_grad_norm_(self._critic_params, self.config.grad_clip, foreach=True)
         self.critic_optimizer.step()
         self.updates += 1
-        if self.updates % c.policy_delay == 0:
+        return critic_loss, mean_q
+
+    def _learn_actor(self, batch: Batch, critic_loss: torch.Tensor, mean_q: float) -> dict[str, float]:
+        """The update's second half, on the critics `_learn_critic` left: the actor's step and the
+        targets', every `policy_delay` updates. Returns the update's losses, as `learn`."""
+        if self.updates % self.config.policy_delay == 0:
             actor_loss = self.actor_loss(batch)
             # Gradients for the actor's parameters only: the critic is not being trained here.
             for param, grad in zip(self._actor_params, torch.autograd.grad(actor_loss, self._actor_params)):
@@ -2304,7 +2358,7 @@ class EnvWorker:
 
     step_async(actions) starts a step and step_wait() returns (obs, reward, terminated, truncated),
     as in Gymnasium's AsyncVectorEnv; `rollout(policy, while_stepping=...)` is `rollout`, with
-    `while_stepping()` run while each step's physics runs. The copy starts from the environment's
+    `while_stepping(last)` run while each step's physics runs. The copy starts from the environment's
     settings and generator (`ReacherEnv.__getstate__`); `close()` ends the process and leaves the
     copy's generator in `np_random`. A worker that dies raises RuntimeError on the next reply.
 
@@ -2329,6 +2383,7 @@ class EnvWorker:
         self.send_seconds = 0.0  # this process's time sending requests
         self.wait_seconds = 0.0  # this process's time waiting for the worker's replies
         self.np_random: np.random.Generator | None = None  # the copy's generator, once closed
+        self.max_steps = env.max_steps  # an episode's steps
         self._waiting = 0  # requests sent whose replies have not been read
         self._closed = False
         self._write(env.__getstate__())
@@ -2384,16 +2439,17 @@ class EnvWorker:
         return self._receive()
 
     def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
-                while_stepping: Callable[[], bool] | None = None) -> Iterator[Transition]:
-        """One episode as `rollout` yields it, step for step, calling `while_stepping()` (`train`:
-        the agent's `learn_ahead`) while each step's physics runs in the worker. When that returns
-        True, the arms get their next actions before the step is yielded, so that they move while
-        the caller stores it: `policy` must then need nothing of what the caller does with the step."""
+                while_stepping: Callable[[bool], bool] | None = None) -> Iterator[Transition]:
+        """One episode as `rollout` yields it, step for step, calling `while_stepping(last)` (`train`:
+        the agent's `learn_ahead`; `last`: whether it is the episode's last step) while each step's
+        physics runs in the worker. When that returns True, the arms get their next actions before
+        the step is yielded, so that they move while the caller stores it: `policy` must then need
+        nothing of what the caller does with the step."""
         obs = self.reset(seed)
         actions = policy(obs)
         self.step_async(actions)
-        while True:
-            early = while_stepping() if while_stepping is not None else False
+        for number in itertools.count(1):
+            early = while_stepping(number >= self.max_steps) if while_stepping is not None else False
             next_obs, rewards, terminated, truncated = self.step_wait()
             step = Transition(obs, actions, rewards, next_obs, terminated, truncated)
             if (terminated | truncated).all():
@@ -2515,8 +2571,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     buffer. With `overlap` (the default) a copy of `env` steps in a worker process (`EnvWorker`)
     while this one learns: while the arms take step t, the agent does the updates that step t
     will schedule whose minibatches do not hold its transitions (`DDPGAgent.learn_ahead`), and
-    the rest once it is stored. Every update and draw is the plain loop's, so both loops make
-    the same run from the same seeds (with the same torch threads); only the time differs.
+    the rest once it is stored; a step that schedules none steps the critics of the next step's
+    update. Every update and draw is the plain loop's, so both loops make the same run from the
+    same seeds (with the same torch threads); only the time differs.
     `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it.
 
     With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`

@@ -144,8 +144,12 @@ def test_both_loops_make_the_same_run_from_the_same_seeds():
 
     # the overlapped loop learns while the worker steps, yet every update and draw is the plain loop's,
     # with minibatches that hold the step under way (a buffer of 120, full and wrapping, two updates a
-    # step) or seldom do (one of 5,000); and the environment's generator goes on from the worker's
-    for config in ({}, {"buffer_size": 120, "learn_times": 2, "warmup_steps": 20}):
+    # step) or seldom do (one of 5,000); with the critics stepped a step ahead where a step learns
+    # nothing (learning every 2, 4 and 8 steps as the episodes go, or every 3 from a wrapping
+    # buffer); and the environment's generator goes on from the worker's
+    for config in ({}, {"buffer_size": 120, "learn_times": 2, "warmup_steps": 20},
+                   {"learn_every": 2, "learn_slowdown": 1, "learn_every_max": 8},
+                   {"buffer_size": 120, "learn_every": 3, "warmup_steps": 20}):
         overlapped, sequential = run(True, **config), run(False, **config)
         np.testing.assert_array_equal(overlapped[0], sequential[0])
         assert torch.equal(overlapped[1], sequential[1]) and overlapped[2] == sequential[2] > 0
