@@ -1843,9 +1843,7 @@ class DDPGAgent:
             return None
         start = time.perf_counter()
         ahead, self._ahead = self._ahead, None
-        done, index, losses = (0, None, None) if ahead is None or ahead.step != self.steps else ahead[1:4]
-        if ahead is not None and ahead.half is not None and ahead.step == self.steps:  # its critics stepped ahead
-            losses, done = self._learn_actor(*ahead.half), 1
+        done, index, losses = self._started(ahead, self.steps)
         for _ in range(done, c.learn_times):
             losses = self.learn(self.buffer.sample(c.batch_size) if index is None else self.buffer.gather(index))
             index = None
@@ -1883,11 +1881,7 @@ class DDPGAgent:
                 if self._ahead is not None:
                     self.learn_seconds += time.perf_counter() - start
             return self.steps >= c.warmup_steps
-        done, index, losses = 0, None, None
-        if pending is not None and pending.step == coming:  # drawn, and perhaps half learnt, a step ago
-            index = pending.index
-            if pending.half is not None:
-                losses, done = self._learn_actor(*pending.half), 1
+        done, index, losses = self._started(pending, coming)  # drawn, and perhaps half learnt, a step ago
         while done < c.learn_times:
             index = self.buffer.draw(c.batch_size, buffered) if index is None else index
             if np.isin(index, slots).any():  # it needs the coming step: `step` learns from it
@@ -1896,6 +1890,15 @@ class DDPGAgent:
         self._ahead = _Ahead(coming, done, index, losses)
         self.learn_seconds += time.perf_counter() - start
         return done == c.learn_times
+
+    def _started(self, ahead: "_Ahead | None", step: int) -> tuple[int, np.ndarray | None, dict | None]:
+        """What `learn_ahead` started for `step`: the updates done, a minibatch drawn for the next,
+        the last losses; an update whose critics stepped ahead gets its actor's half now."""
+        if ahead is None or ahead.step != step:
+            return 0, None, None
+        if ahead.half is not None:
+            return 1, None, self._learn_actor(*ahead.half)
+        return ahead.done, ahead.index, ahead.losses
 
     def _critic_ahead(self, then: int) -> "_Ahead | None":
         """Two steps before step `then` is stored (the arms taking the step before it, in the same
