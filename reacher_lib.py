@@ -55,13 +55,14 @@ import warnings
 from dataclasses import dataclass
 from typing import Callable, Iterator, NamedTuple
 
-import matplotlib.pyplot as plt
 import gymnasium
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
+# matplotlib.pyplot is imported in the functions that plot: without it, the command line and the
+# physics worker (EnvWorker) start 0.4 s sooner
 
 #: The torch threads a learner takes (`train`, `bench`, and every loop of one's own: importing this
 #: module sets torch to it). On two cores, the default update (batch 256, 128 units) made 277 a
@@ -2373,10 +2374,12 @@ class EnvWorker:
         if env.render_mode == "human":
             raise ValueError("overlap=True steps a copy of the environment in another process, where no window"
                              " can show it: train a human-rendered environment with overlap=False")
-        # this very file, whatever its name and wherever it is (a learner's copy, a renamed one)
-        code = ("import signal, sys, importlib.util as u; signal.signal(signal.SIGINT, signal.SIG_IGN);"
+        # this very file, whatever its name and wherever it is (a learner's copy, a renamed one); once
+        # its environment is closed it exits at once, without the interpreter's teardown (0.4 s with torch)
+        code = ("import os, signal, sys, importlib.util as u; signal.signal(signal.SIGINT, signal.SIG_IGN);"
                 " spec = u.spec_from_file_location('reacher_lib', sys.argv[1]); module = u.module_from_spec(spec);"
-                " sys.modules['reacher_lib'] = module; spec.loader.exec_module(module); module._env_worker()")
+                " sys.modules['reacher_lib'] = module; spec.loader.exec_module(module); module._env_worker();"
+                " sys.stderr.flush(); os._exit(0)")
         here = os.path.abspath(__file__)
         # its own session: Ctrl-C at a terminal is the training process's to handle, and it closes us
         self.process = subprocess.Popen([sys.executable, "-c", code, here], stdin=subprocess.PIPE,
@@ -3526,6 +3529,7 @@ def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLV
 
     The window's mean starts at the episode that fills the window (100); before it, a thinner line
     is the mean of the episodes so far, which the solve criterion does not count."""
+    import matplotlib.pyplot as plt
     ax = ax or plt.figure(figsize=(8, 4)).gca()
     scores, means = np.asarray(history.episode_scores), np.asarray(history.window_means)
     episodes, full = np.arange(1, len(scores) + 1), history.window - 1  # index of the first full window
@@ -3567,6 +3571,7 @@ def record_episode(env: ReacherEnv, policy: Callable[[np.ndarray], np.ndarray], 
 
 def save_gif(frames: list[np.ndarray], path: str | os.PathLike, fps: int = 12) -> None:
     """Write frames (RGB uint8 arrays) as an animated GIF, through matplotlib's Pillow writer."""
+    import matplotlib.pyplot as plt
     from matplotlib import animation
 
     if not frames:
@@ -3590,6 +3595,7 @@ def plot_networks(config: DDPGConfig | None = None, obs_size: int = OBSERVATION_
                   ax=None):
     """A picture of the actor and the critic of `config` (the default's if None): their layers and
     sizes, where the action enters the critic, and where each loss's gradient flows. Returns the axes."""
+    import matplotlib.pyplot as plt
     config = config or DDPGConfig()
     ax = ax or plt.figure(figsize=(11, 4.4)).gca()
     ax.set_xlim(0, 11)
@@ -3637,6 +3643,7 @@ def plot_hand_paths(recording: dict, arms: tuple[int, ...] = (0, 1, 2), axes=Non
     """Top views of the hands' paths against their goals' paths, one panel per arm (every goal
     circles its own shoulder on the same radius-8 ring, so on one panel they would lie on each
     other). Returns the axes."""
+    import matplotlib.pyplot as plt
     if axes is None:
         _, axes = plt.subplots(1, len(arms), figsize=(3.6 * len(arms), 3.8), squeeze=False)
         axes = axes[0]
@@ -4128,6 +4135,7 @@ def benchmark_scaling(arm_counts: tuple[int, ...] = SCALING_ARMS, steps: int = 2
 
 def plot_scaling(rows: list[dict], ax=None):
     """Seconds per 1000-step episode against the number of arms, environment and learner apart."""
+    import matplotlib.pyplot as plt
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 3.6))
     arms = [r["num_arms"] for r in rows]
@@ -4367,6 +4375,7 @@ def _make_writable_folder(folder: str, command: str) -> None:
 
 
 def _save_figure(ax, path: str) -> None:
+    import matplotlib.pyplot as plt
     ax.figure.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(ax.figure)
 

@@ -103,8 +103,16 @@ def test_bench_names_each_part_on_stderr_as_it_runs_and_sums_them_up(monkeypatch
 def test_train_says_value_errors_with_trains_own_usage(capsys, tmp_path):
     err = refused(capsys, "train", "--set", "gamma=2")
     assert "usage: reacher_lib.py train" in err and "train: error: --set: DDPGConfig.gamma must be in [0, 1]" in err
-    err = refused(capsys, "train", "--resume", str(tmp_path), "--seed", "1")
-    assert "usage: reacher_lib.py train" in err and "drop --set, --arms and --seed" in err
+    err = refused(capsys, "train", "--set", "colour=blue")  # the fields it takes, named
+    assert "usage: reacher_lib.py train" in err and "FIELD=VALUE" in err and "n_step" in err
+    assert "usage: reacher_lib.py train" in refused(capsys, "train", "--max-episodes", "-3")
+    for bad in ("0", "101", "two"):
+        err = refused(capsys, "train", "--arms", bad, "--quiet")
+        assert "usage: reacher_lib.py train" in err and "--arms" in err.splitlines()[-1], bad
+    # --resume goes on with the run's own configuration, arms and seed
+    for extra in (["--seed", "1"], ["--set", "n_step=1"], ["--arms", "20"]):
+        err = refused(capsys, "train", "--resume", str(tmp_path), *extra)
+        assert "usage: reacher_lib.py train" in err and "drop --set, --arms and --seed" in err, extra
 
 
 def test_resume_keeps_the_runs_own_episode_budget(tmp_path, monkeypatch):

@@ -36,14 +36,9 @@ def test_cli_evaluate_prints_one_json_object_with_the_mean_score():
 
 
 def test_cli_rejects_bad_arguments_with_a_usage_line():
+    # the process itself (tests/test_command_line.py checks each refusal in this one)
     done = run_cli("evaluate", "--episodes", "zero")
     assert done.returncode == 2 and "usage:" in done.stderr and "positive integer" in done.stderr
-    done = run_cli("train", "--max-episodes", "-3")
-    assert done.returncode == 2 and "usage:" in done.stderr
-    done = run_cli("train", "--set", "gamma=2")
-    assert done.returncode == 2 and "usage:" in done.stderr and "DDPGConfig.gamma must be in [0, 1]" in done.stderr
-    done = run_cli("train", "--set", "colour=blue")
-    assert done.returncode == 2 and "FIELD=VALUE" in done.stderr and "n_step" in done.stderr
 
 
 def test_cli_says_in_one_line_when_a_checkpoint_is_missing_or_foreign(tmp_path):
@@ -72,9 +67,10 @@ def test_cli_render_writes_a_gif(tmp_path):
 
 
 def test_cli_train_writes_its_outputs(tmp_path):
-    # two short episodes of the real command: the files and their fields, not the learning
+    # two short episodes of the real command: the files and their fields, not the learning (so seldom)
     done = run_cli("train", "--seed", "3", "--max-episodes", "2", "--out", str(tmp_path), "--quiet",
-                   "--set", "batch_size=128", "--set", "noise=gaussian", "--threads", "1", timeout=900)
+                   "--set", "batch_size=128", "--set", "noise=gaussian", "--set", "learn_every=10", "--threads", "1",
+                   timeout=900)
     assert done.returncode == 0, done.stderr
     for name in ("checkpoint.pt", "agent.pt", "scores.csv", "scores.png", "summary.json"):
         assert (tmp_path / name).exists(), name
@@ -97,22 +93,19 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert done.returncode == 0, done.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["episodes"] == 3 and summary["resumed"] is True and summary["config"]["batch_size"] == 128
+    assert summary["config"]["learn_every"] == 10
     assert summary["seed"] == 3  # the run's own seed, which the checkpoint records
     assert summary["overlap"] is False and "--no-overlap" in summary["command"]
     assert len((tmp_path / "scores.csv").read_text().splitlines()) == 4
 
 
-def test_cli_train_refuses_bad_folders_and_resume_with_set_in_one_line(tmp_path):
+def test_cli_train_refuses_bad_folders_in_one_line(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     done = run_cli("train", "--max-episodes", "1", "--out", str(blocker / "run"), "--quiet")
     assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "cannot write" in done.stderr
     done = run_cli("train", "--resume", str(tmp_path), "--quiet")
     assert done.returncode == 1 and done.stderr.strip().count("\n") == 0 and "nothing to resume" in done.stderr
-    done = run_cli("train", "--resume", str(tmp_path), "--set", "n_step=1")
-    assert done.returncode == 2 and "usage:" in done.stderr and "drop --set" in done.stderr
-    done = run_cli("train", "--resume", str(tmp_path), "--seed", "1")
-    assert done.returncode == 2 and "usage:" in done.stderr and "--seed" in done.stderr.splitlines()[-1]
 
 
 def _children_of(parent: int) -> list[int]:
@@ -137,7 +130,10 @@ def test_cli_train_stops_at_ctrl_c_saves_and_exits_130(tmp_path):
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                # a job started in the background inherits SIGINT ignored: undo that, as a shell would
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    time.sleep(15)  # past the imports and the environment's start, into the first episodes
+    deadline = time.monotonic() + 120
+    while not _children_of(process.pid) and time.monotonic() < deadline:  # past the imports: the worker starts
+        time.sleep(0.1)
+    time.sleep(4)  # into the first episodes
     workers = _children_of(process.pid)
     assert len(workers) == 1  # the physics worker
     process.send_signal(signal.SIGINT)
@@ -181,7 +177,7 @@ def test_cli_refuses_a_plain_pickle_without_torchs_warning(tmp_path):
     assert "not a reacher_lib checkpoint" in done.stderr and "Warning" not in done.stderr
 
 
-def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
+def test_cli_train_on_one_arm(tmp_path):
     # the original's one-arm version from the command line: the same files, one arm's column
     done = run_cli("train", "--arms", "1", "--seed", "2", "--max-episodes", "2", "--out", str(tmp_path), "--quiet",
                    "--set", "warmup_steps=200", "--set", "batch_size=64", "--threads", "1", timeout=600)
@@ -196,11 +192,6 @@ def test_cli_train_on_one_arm_and_the_arm_count_is_checked(tmp_path):
     as_json = lambda config: json.loads(json.dumps(dataclasses.asdict(config)))
     assert summary["config"] == as_json(rl.DDPGConfig(**{**rl.ONE_ARM_SETTINGS, "warmup_steps": 200, "batch_size": 64}))
     assert summary["config"] != as_json(rl.DDPGConfig(warmup_steps=200, batch_size=64))
-    for bad in ("0", "101", "two"):
-        done = run_cli("train", "--arms", bad, "--quiet")
-        assert done.returncode == 2 and "usage:" in done.stderr and "--arms" in done.stderr, bad
-    done = run_cli("train", "--resume", str(tmp_path), "--arms", "20")
-    assert done.returncode == 2 and "drop --set, --arms and --seed" in done.stderr
 
 
 def test_the_recorded_one_arm_runs_are_train_arms_1_with_one_arm_settings_and_every_seed_solves():
