@@ -1723,16 +1723,26 @@ ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None}
 
 
+def _finish(update: Iterator[None]) -> dict[str, float]:
+    """Run an update paused part-way (`DDPGAgent._update`) to its end; returns its losses."""
+    while True:
+        try:
+            next(update)
+        except StopIteration as end:
+            return end.value
+
+
 class _Ahead(NamedTuple):
     """What `DDPGAgent.learn_ahead` did for a coming `step`: its updates `done`, the minibatch `index`
-    drawn for the next one, the last update's `losses`, and an update whose critics have stepped
-    and whose actor has not (`half`: the batch, the critics' loss and the batch's mean Q)."""
+    drawn for the next one, the last update's `losses`, and an update under way (`update`, paused
+    after `parts` of its critics' parts: `DDPGAgent._update`)."""
 
     step: int
     done: int
     index: np.ndarray | None
     losses: dict[str, float] | None
-    half: tuple | None = None
+    update: Iterator[None] | None = None
+    parts: int = 0
 
 
 class DDPGAgent:
@@ -1804,9 +1814,9 @@ class DDPGAgent:
         self.learning_interval = self.config.learning_interval(self.episodes)
         self.noise.reset()
         self.n_step_returns.reset()
-        if self._ahead is not None and self._ahead.half is not None:
-            raise RuntimeError("an update was started ahead for a step of the episode that ended: learn_ahead(last=True)"
-                               " must say when the arms take an episode's last step")
+        if self._ahead is not None and self._ahead.update is not None:
+            raise RuntimeError("an update was started ahead for a step of the episode that ended: learn_ahead(steps_left)"
+                               " must say how many steps the episode has left")
         self._ahead = None
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
@@ -1856,16 +1866,17 @@ class DDPGAgent:
         c = self.config
         return steps > c.warmup_steps and buffered >= c.batch_size and steps % self.learning_interval == 0
 
-    def learn_ahead(self, last: bool = True) -> bool:
+    def learn_ahead(self, steps_left: int = 0) -> bool:
         """The overlapped loop's head start (`EnvWorker.rollout`): while the arms take a step, do the
         updates that `step` will do once that step is stored, as far as their minibatches hold
         none of the transitions it will store (which are not there yet); `step` does the rest.
         Every update, minibatch and draw is the one `step` alone makes: only the time differs.
 
-        A step that learns nothing leaves its physics' time free: unless it is the episode's
-        `last`, it steps the critics of the next step's update there (its first half, if its
-        minibatch is already stored), and that step's physics runs beside the actor's half. The
-        critics are not used in acting, so the actions are those of the plain loop.
+        A step that learns nothing leaves its physics' time free. If the episode's next update
+        comes within its `steps_left` (the steps after this one), it draws that update's minibatch
+        and, once its transitions are stored, does one of the update's critics' parts
+        (`_update`), one a step; the actor's part waits for the update's own step. The critics
+        are not used in acting, so the actions are those of the plain loop.
 
         Returns True when acting on the coming observation needs nothing that storing the step
         does: its updates are all done and the warm-up is over (`act` then decides as it would
@@ -1877,12 +1888,12 @@ class DDPGAgent:
         slots, buffered = self.buffer.next_slots(self.num_arms if ready else 0)
         start = time.perf_counter()
         if not self._learns_at(coming, buffered):
-            if not last and ready and c.learn_times == 1 and type(self).learn is DDPGAgent.learn:
-                self._ahead = self._critic_ahead(coming + 1)
+            if ready and c.learn_times == 1 and type(self).learn is DDPGAgent.learn:
+                self._ahead = self._critics_ahead(pending, coming, steps_left)
                 if self._ahead is not None:
                     self.learn_seconds += time.perf_counter() - start
             return self.steps >= c.warmup_steps
-        done, index, losses = self._started(pending, coming)  # drawn, and perhaps half learnt, a step ago
+        done, index, losses = self._started(pending, coming)  # drawn, and perhaps partly learnt, before
         while done < c.learn_times:
             index = self.buffer.draw(c.batch_size, buffered) if index is None else index
             if np.isin(index, slots).any():  # it needs the coming step: `step` learns from it
@@ -1894,25 +1905,34 @@ class DDPGAgent:
 
     def _started(self, ahead: "_Ahead | None", step: int) -> tuple[int, np.ndarray | None, dict | None]:
         """What `learn_ahead` started for `step`: the updates done, a minibatch drawn for the next,
-        the last losses; an update whose critics stepped ahead gets its actor's half now."""
+        the last losses; an update under way is finished now."""
         if ahead is None or ahead.step != step:
             return 0, None, None
-        if ahead.half is not None:
-            return 1, None, self._learn_actor(*ahead.half)
+        if ahead.update is not None:
+            return 1, None, _finish(ahead.update)
         return ahead.done, ahead.index, ahead.losses
 
-    def _critic_ahead(self, then: int) -> "_Ahead | None":
-        """Two steps before step `then` is stored (the arms taking the step before it, in the same
-        episode): if `then` learns, draw its minibatch, and step the critics on it if its
-        transitions are all stored already (`learn_ahead`)."""
-        slots, buffered = self.buffer.next_slots(2 * self.num_arms)  # the two stores still to come
-        if not self._learns_at(then, buffered):
-            return None
-        index = self.buffer.draw(self.config.batch_size, buffered)
-        if np.isin(index, slots).any():
-            return _Ahead(then, 0, index, None)
-        batch = self.buffer.gather(index)
-        return _Ahead(then, 0, None, None, (batch, *self._learn_critic(batch)))
+    def _critics_ahead(self, pending: "_Ahead | None", coming: int, steps_left: int) -> "_Ahead | None":
+        """While the arms take step `coming`, which learns nothing: the next update of the episode,
+        drawn (if `pending` has not yet) and, once its minibatch is stored, one critics' part further
+        (`learn_ahead`). Every step until that update's stores a transition per arm."""
+        if pending is None:
+            then = coming - coming % self.learning_interval + self.learning_interval
+            if then - coming > steps_left:  # the episode ends first
+                return None
+            _, buffered = self.buffer.next_slots((then - self.steps) * self.num_arms)
+            if not self._learns_at(then, buffered):
+                return None
+            pending = _Ahead(then, 0, self.buffer.draw(self.config.batch_size, buffered), None)
+        if pending.update is None:
+            slots, _ = self.buffer.next_slots((pending.step - self.steps) * self.num_arms)  # still to come
+            if np.isin(pending.index, slots).any():
+                return pending
+            pending = pending._replace(index=None, update=self._update(self.buffer.gather(pending.index)))
+        if pending.parts < self.CRITIC_PARTS:
+            next(pending.update)
+            pending = pending._replace(parts=pending.parts + 1)
+        return pending
 
     # -- one update, in its named parts ----------------------------------------------------------
 
@@ -1957,27 +1977,29 @@ class DDPGAgent:
         The critics step on `critic_loss`; every `policy_delay` updates (1: every update) the actor
         steps on `actor_loss` and the targets follow (`update_targets`).
         """
-        return self._learn_actor(batch, *self._learn_critic(batch))
+        return _finish(self._update(batch))
 
-    def _learn_critic(self, batch: Batch) -> tuple[torch.Tensor, float]:
-        """The update's first half: the critics' step. Returns their loss and the batch's mean Q."""
+    #: The parts of an update (`_update`) that touch only the critics: the overlapped loop may run
+    #: them while the arms take the steps before the update's own.
+    CRITIC_PARTS = 2
+
+    def _update(self, batch: Batch) -> Iterator[None]:
+        """`learn`, pausing after each of its CRITIC_PARTS: the critics' loss, then their step. What
+        follows (the actor's step and the targets') changes the actions. Returns the losses."""
         self._batch_q = None
         critic_loss = self.critic_loss(batch)
         if self._batch_q is None:  # a critic_loss of one's own: ask the critic
             with torch.no_grad():
                 self._batch_q = self.critics[0](batch.obs, batch.actions)
         mean_q = self._batch_q.mean().item()  # what the critic believes of the batch, as CleanRL logs qf1_values
+        yield
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         if self.config.grad_clip is not None:
             nn.utils.clip_grad_norm_(self._critic_params, self.config.grad_clip, foreach=True)
         self.critic_optimizer.step()
         self.updates += 1
-        return critic_loss, mean_q
-
-    def _learn_actor(self, batch: Batch, critic_loss: torch.Tensor, mean_q: float) -> dict[str, float]:
-        """The update's second half, on the critics `_learn_critic` left: the actor's step and the
-        targets', every `policy_delay` updates. Returns the update's losses, as `learn`."""
+        yield
         if self.updates % self.config.policy_delay == 0:
             actor_loss = self.actor_loss(batch)
             # Gradients for the actor's parameters only: the critic is not being trained here.
@@ -2362,7 +2384,7 @@ class EnvWorker:
 
     step_async(actions) starts a step and step_wait() returns (obs, reward, terminated, truncated),
     as in Gymnasium's AsyncVectorEnv; `rollout(policy, while_stepping=...)` is `rollout`, with
-    `while_stepping(last)` run while each step's physics runs. The copy starts from the environment's
+    `while_stepping(steps_left)` run while each step's physics runs. The copy starts from the environment's
     settings and generator (`ReacherEnv.__getstate__`); `close()` ends the process and leaves the
     copy's generator in `np_random`. A worker that dies raises RuntimeError on the next reply.
 
@@ -2445,17 +2467,17 @@ class EnvWorker:
         return self._receive()
 
     def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
-                while_stepping: Callable[[bool], bool] | None = None) -> Iterator[Transition]:
-        """One episode as `rollout` yields it, step for step, calling `while_stepping(last)` (`train`:
-        the agent's `learn_ahead`; `last`: whether it is the episode's last step) while each step's
-        physics runs in the worker. When that returns True, the arms get their next actions before
+                while_stepping: Callable[[int], bool] | None = None) -> Iterator[Transition]:
+        """One episode as `rollout` yields it, step for step, calling `while_stepping(steps_left)`
+        (`train`: the agent's `learn_ahead`; `steps_left`: the episode's steps after this one) while
+        each step's physics runs in the worker. When that returns True, the arms get their next actions before
         the step is yielded, so that they move while the caller stores it: `policy` must then need
         nothing of what the caller does with the step."""
         obs = self.reset(seed)
         actions = policy(obs)
         self.step_async(actions)
         for number in itertools.count(1):
-            early = while_stepping(number >= self.max_steps) if while_stepping is not None else False
+            early = while_stepping(self.max_steps - number) if while_stepping is not None else False
             next_obs, rewards, terminated, truncated = self.step_wait()
             step = Transition(obs, actions, rewards, next_obs, terminated, truncated)
             if (terminated | truncated).all():
@@ -2577,8 +2599,8 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     buffer. With `overlap` (the default) a copy of `env` steps in a worker process (`EnvWorker`)
     while this one learns: while the arms take step t, the agent does the updates that step t
     will schedule whose minibatches do not hold its transitions (`DDPGAgent.learn_ahead`), and
-    the rest once it is stored; a step that schedules none steps the critics of the next step's
-    update. Every update and draw is the plain loop's, so both loops make the same run from the
+    the rest once it is stored; a step that schedules none does a part of the critics' work of
+    the episode's next update. Every update and draw is the plain loop's, so both loops make the same run from the
     same seeds (with the same torch threads); only the time differs.
     `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it.
 

@@ -134,7 +134,17 @@ def test_train_is_reproducible_from_the_seeds():
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
-def test_both_loops_make_the_same_run_from_the_same_seeds():
+def test_both_loops_make_the_same_run_from_the_same_seeds(monkeypatch):
+    ahead = []  # the critics' parts each update did before its own step (0: its minibatch waited for it)
+    started = rl.DDPGAgent._started
+
+    def counting(self, pending, step):
+        if pending is not None and pending.step == step and (pending.update is not None or pending.index is not None):
+            ahead.append(pending.parts)
+        return started(self, pending, step)
+
+    monkeypatch.setattr(rl.DDPGAgent, "_started", counting)
+
     def run(overlap, **config):
         env, agent = quick_setup(seed=4, **config)
         history = rl.train(env, agent, max_episodes=3, window=100, progress=False, overlap=overlap)
@@ -144,16 +154,22 @@ def test_both_loops_make_the_same_run_from_the_same_seeds():
 
     # the overlapped loop learns while the worker steps, yet every update and draw is the plain loop's,
     # with minibatches that hold the step under way (a buffer of 120, full and wrapping, two updates a
-    # step) or seldom do (one of 5,000); with the critics stepped a step ahead where a step learns
-    # nothing (learning every 2, 4 and 8 steps as the episodes go, or every 3 from a wrapping
-    # buffer); and the environment's generator goes on from the worker's
+    # step) or seldom do (one of 5,000); with the critics' parts done in the steps before an update
+    # where they learn nothing (learning every 2, 4 and 8 steps as the episodes go, or every 3 from
+    # a wrapping buffer, where some minibatches wait for their transitions); and the environment's
+    # generator goes on from the worker's
     for config in ({}, {"buffer_size": 120, "learn_times": 2, "warmup_steps": 20},
                    {"learn_every": 2, "learn_slowdown": 1, "learn_every_max": 8},
                    {"buffer_size": 120, "learn_every": 3, "warmup_steps": 20}):
-        overlapped, sequential = run(True, **config), run(False, **config)
+        ahead.clear()
+        overlapped = run(True, **config)
+        parts = set(ahead)
+        sequential = run(False, **config)
         np.testing.assert_array_equal(overlapped[0], sequential[0])
         assert torch.equal(overlapped[1], sequential[1]) and overlapped[2] == sequential[2] > 0
         np.testing.assert_array_equal(overlapped[3], sequential[3])
+        if "learn_every" in config:  # the updates spread over the steps before theirs, and some could not be
+            assert parts == {0, 1, 2} if config["learn_every"] == 3 else {1, 2} <= parts, (config, parts)
     assert not np.array_equal(run(True)[0], run(True, lr_actor=1e-2)[0])  # scores that tell runs apart
 
 
