@@ -1913,9 +1913,10 @@ class DDPGAgent:
         return ahead.done, ahead.index, ahead.losses
 
     def _critics_ahead(self, pending: "_Ahead | None", coming: int, steps_left: int) -> "_Ahead | None":
-        """While the arms take step `coming`, which learns nothing: the next update of the episode,
-        drawn (if `pending` has not yet) and, once its minibatch is stored, one critics' part further
-        (`learn_ahead`). Every step until that update's stores a transition per arm."""
+        """While the arms take step `coming`, which learns nothing (`learn_ahead`): draw the minibatch
+        of the episode's next update, unless `pending` holds it, and once its transitions are all
+        stored, run the next of that update's critics' parts. Called only while every step stores a
+        transition per arm (`NStepReturns.returns_next`)."""
         if pending is None:
             then = coming - coming % self.learning_interval + self.learning_interval
             if then - coming > steps_left:  # the episode ends first
