@@ -1929,10 +1929,10 @@ class DDPGAgent:
             slots, _ = self.buffer.next_slots((pending.step - self.steps) * self.num_arms)  # still to come
             if np.isin(pending.index, slots).any():
                 return pending
-            pending = pending._replace(index=None, update=self._update(self.buffer.gather(pending.index)))
+            pending = _Ahead(pending.step, 0, None, None, self._update(self.buffer.gather(pending.index)))
         if pending.parts < self.CRITIC_PARTS:
             next(pending.update)
-            pending = pending._replace(parts=pending.parts + 1)
+            pending = _Ahead(pending.step, 0, None, None, pending.update, pending.parts + 1)
         return pending
 
     # -- one update, in its named parts ----------------------------------------------------------
