@@ -1815,8 +1815,8 @@ class DDPGAgent:
         self.noise.reset()
         self.n_step_returns.reset()
         if self._ahead is not None and self._ahead.update is not None:
-            raise RuntimeError("an update was started ahead for a step of the episode that ended: learn_ahead(steps_left)"
-                               " must say how many steps the episode has left")
+            raise RuntimeError("an update was started ahead for a step of the episode that ended:"
+                               " learn_ahead(steps_left) must say how many steps the episode has left")
         self._ahead = None
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
@@ -2385,9 +2385,10 @@ class EnvWorker:
 
     step_async(actions) starts a step and step_wait() returns (obs, reward, terminated, truncated),
     as in Gymnasium's AsyncVectorEnv; `rollout(policy, while_stepping=...)` is `rollout`, with
-    `while_stepping(steps_left)` run while each step's physics runs. The copy starts from the environment's
-    settings and generator (`ReacherEnv.__getstate__`); `close()` ends the process and leaves the
-    copy's generator in `np_random`. A worker that dies raises RuntimeError on the next reply.
+    `while_stepping(steps_left)` run while each step's physics runs. The copy starts from the
+    environment's settings and generator (`ReacherEnv.__getstate__`); `close()` ends the process
+    and leaves the copy's generator in `np_random`. A worker that dies raises RuntimeError on the
+    next reply.
 
     The worker is a fresh Python (`subprocess`) that imports this file, not a `multiprocessing`
     child: that would run a learner's script again unless it had an `if __name__ == "__main__"` guard.
@@ -2471,9 +2472,9 @@ class EnvWorker:
                 while_stepping: Callable[[int], bool] | None = None) -> Iterator[Transition]:
         """One episode as `rollout` yields it, step for step, calling `while_stepping(steps_left)`
         (`train`: the agent's `learn_ahead`; `steps_left`: the episode's steps after this one) while
-        each step's physics runs in the worker. When that returns True, the arms get their next actions before
-        the step is yielded, so that they move while the caller stores it: `policy` must then need
-        nothing of what the caller does with the step."""
+        each step's physics runs in the worker. When that returns True, the arms get their next
+        actions before the step is yielded, so that they move while the caller stores it: `policy`
+        must then need nothing of what the caller does with the step."""
         obs = self.reset(seed)
         actions = policy(obs)
         self.step_async(actions)
@@ -2601,8 +2602,8 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     while this one learns: while the arms take step t, the agent does the updates that step t
     will schedule whose minibatches do not hold its transitions (`DDPGAgent.learn_ahead`), and
     the rest once it is stored; a step that schedules none does a part of the critics' work of
-    the episode's next update. Every update and draw is the plain loop's, so both loops make the same run from the
-    same seeds (with the same torch threads); only the time differs.
+    the episode's next update. Every update and draw is the plain loop's, so both loops make the
+    same run from the same seeds (with the same torch threads); only the time differs.
     `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it.
 
     With `checkpoint`, the agent and the scores are saved there every `checkpoint_every`

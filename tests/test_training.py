@@ -173,6 +173,33 @@ def test_both_loops_make_the_same_run_from_the_same_seeds(monkeypatch):
     assert not np.array_equal(run(True)[0], run(True, lr_actor=1e-2)[0])  # scores that tell runs apart
 
 
+def test_an_update_started_ahead_is_never_left_across_an_episodes_end():
+    def steps_until_the_critics_step_ahead(steps_left):
+        """Take the overlapped loop's calls in one process; the step (1-49) at which a step that
+        learns nothing stepped the critics of the coming update, or None."""
+        env, agent = quick_setup(seed=5, learn_every=4, learn_slowdown=None)  # 50 steps an episode
+        obs, _ = env.reset()
+        agent.reset()
+        for step in range(1, 50):
+            updates = agent.updates
+            agent.learn_ahead(steps_left(step))
+            if agent.updates > updates and step % 4:
+                return agent, step
+            actions = agent.act(obs)
+            next_obs, rewards, terminated, truncated, _ = env.step(actions)
+            agent.step(obs, actions, rewards, next_obs, terminated)
+            obs = next_obs
+        return agent, None
+
+    agent, step = steps_until_the_critics_step_ahead(lambda step: 3)  # told, wrongly, that 3 steps are left
+    assert step is not None
+    with pytest.raises(RuntimeError, match="learn_ahead"):  # never an update half done in the next episode
+        agent.reset()
+    agent, step = steps_until_the_critics_step_ahead(lambda step: 0)  # each step the last: nothing starts early
+    assert step is None
+    agent.reset()
+
+
 def _children() -> set[int]:
     """Live child processes of this one (Linux's /proc), to check that no worker outlives its run."""
     import os
