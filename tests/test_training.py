@@ -175,8 +175,8 @@ def test_both_loops_make_the_same_run_from_the_same_seeds(monkeypatch):
 
 def test_an_update_started_ahead_is_never_left_across_an_episodes_end():
     def steps_until_the_critics_step_ahead(steps_left):
-        """Take the overlapped loop's calls in one process; the step (1-49) at which a step that
-        learns nothing stepped the critics of the coming update, or None."""
+        """Make the overlapped loop's calls in one process; return the agent and the step (1-49) at
+        which a step that learns nothing stepped the critics of the coming update, or None."""
         env, agent = quick_setup(seed=5, learn_every=4, learn_slowdown=None)  # 50 steps an episode
         obs, _ = env.reset()
         agent.reset()
