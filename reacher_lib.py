@@ -4087,31 +4087,33 @@ def _torch_threads(count: int) -> Iterator[None]:
 
 
 def _episode_seconds(env: ReacherEnv, agent: DDPGAgent, overlap: bool) -> float:
-    """Wall seconds of one training episode (act, step, store, learn), in the overlapped loop or the
-    sequential one; the worker's start, paid once per run, is not counted."""
+    """Wall seconds of an agent's second training episode (act, step, store, learn), in the
+    overlapped loop or the sequential one. The first, untimed, does what a run's first does: it
+    fills the buffer with an episode's transitions (the agent's warm-up must last it) and starts the
+    worker, whose first episode is slower than those after it."""
     with EnvWorker(env) if overlap else contextlib.nullcontext() as worker, _torch_threads(learner_threads(overlap)):
-        if worker is not None:
-            worker.reset()  # waits for the worker to start
         episode = _training_rollout(env, worker, agent)
-        start = time.perf_counter()
-        agent.reset()
-        for step in episode(agent.act):
-            agent.step(*step)
+        for _ in range(2):
+            start = time.perf_counter()
+            agent.reset()
+            for step in episode(agent.act):
+                agent.step(*step)
         return time.perf_counter() - start
 
 
 def benchmark_loops(config: DDPGConfig | None = None, seed: int = 0, max_steps: int = MAX_STEPS) -> dict:
     """The overlapped and the sequential training loop side by side, in one run: a warm-up episode
     and a learning episode at each learning interval that `config`'s schedule reaches within 100
-    episodes, each timed in both loops, one after the other; and what 100 episodes cost each way."""
+    episodes, each timed in both loops, one after the other, after a warm-up episode of its own
+    (`_episode_seconds`); and what 100 episodes cost each way."""
     config = DDPGConfig() if config is None else config
     with ReacherEnv(NUM_ARMS, seed=seed, max_steps=max_steps) as env:
         warmup_episodes = math.ceil(config.warmup_steps / env.max_steps)
         schedule = [config.learning_interval(e) for e in range(warmup_episodes + 1, SOLVE_WINDOW + 1)]
-        cases = {"warm-up": dataclasses.replace(config, warmup_steps=env.max_steps + 1)}
+        cases = {"warm-up": dataclasses.replace(config, warmup_steps=2 * env.max_steps + 1)}
         for interval in sorted(set(schedule)):
             cases[f"learn every {interval}"] = dataclasses.replace(config, learn_every=interval, learn_slowdown=None,
-                                                                   warmup_steps=0)
+                                                                   warmup_steps=env.max_steps)
         rows = []
         for name, case in cases.items():
             seconds = {}

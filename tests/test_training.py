@@ -427,6 +427,17 @@ def test_loops_benchmark_times_each_interval_both_ways_and_restores_torch_thread
     assert result["torch_threads"]["overlapped"] == rl.learner_threads(True) <= threads
 
 
+@pytest.mark.parametrize("overlap", [True, False])
+def test_a_loops_episode_is_timed_after_a_warm_up_episode_of_its_own(overlap):
+    # A run's learning episodes come after a warm-up in a worker already going: so do bench's.
+    config = rl.DDPGConfig(warmup_steps=30, batch_size=16, actor_hidden=(16, 16), critic_hidden=(16, 16))
+    with rl.ReacherEnv(2, seed=0, max_steps=30) as env:
+        agent = rl.DDPGAgent.for_env(env, config, seed=0)
+        assert rl._episode_seconds(env, agent, overlap) > 0
+    assert agent.episodes == 2 and agent.steps == 60
+    assert agent.updates == 30  # the second episode learns every step, from the first's transitions
+
+
 def test_importing_the_module_sets_torch_to_the_learners_threads():
     out = subprocess.run([sys.executable, "-c", "import reacher_lib, torch; print(torch.get_num_threads())"],
                          capture_output=True, text=True, check=True, cwd=ROOT)
