@@ -4310,12 +4310,16 @@ EVALUATION_SEED = 1000  # `evaluate` and `render` start here: seeds 0 to 999 are
 
 def machine() -> dict:
     """What made a run, as its summary.json records it: the processor, its cores, the system and
-    the versions that compute the arithmetic. Another processor or version makes another run of the
-    same seed (its kernels differ in the last digits, which a hundred episodes amplify)."""
+    the versions that compute the arithmetic. Another processor or version may make another run of
+    the same seed (where its kernels differ in the last digits, which a hundred episodes amplify)."""
     cpu = platform.processor() or platform.machine()
-    with contextlib.suppress(OSError):
+    with contextlib.suppress(OSError):  # Linux: the name, and on x86 which generation bears it
         with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+            fields = dict(line.split(":", 1) for line in itertools.takewhile(str.strip, f) if ":" in line)
+        fields = {key.strip(): value.strip() for key, value in fields.items()}
+        cpu = fields.get("model name", cpu)
+        if "cpu family" in fields and "model" in fields:
+            cpu += f" (family {fields['cpu family']}, model {fields['model']})"
     return {"cpu": cpu, "cores": os.cpu_count(), "system": f"{platform.system()} {platform.machine()}",
             "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
             "pybullet": _distribution_version("pybullet", "pybullet-arm64")}

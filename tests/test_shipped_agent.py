@@ -84,6 +84,9 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert summary["resumed"] is False and summary["window"] == 100 and summary["peak_memory_mib"] > 100
     assert summary["overlap"] is True  # the default: the arms step in a worker process
     assert summary["max_episodes"] == 2  # what --resume goes on with
+    assert summary["machine"] == rl.machine() and summary["machine"]["torch"] == torch.__version__
+    if os.path.exists("/proc/cpuinfo") and "cpu family" in open("/proc/cpuinfo").read():  # Linux on x86
+        assert re.search(r"\(family \d+, model \d+\)$", summary["machine"]["cpu"])  # which of a name's generations
     assert done.stdout.splitlines()[-2:] == [  # how to score and watch what it wrote
         f"score your agent without noise: python reacher_lib.py evaluate {tmp_path / 'agent.pt'}",
         f"watch it: python reacher_lib.py render {tmp_path / 'agent.pt'} --out {tmp_path / 'arms.gif'}"]
