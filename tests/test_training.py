@@ -120,7 +120,10 @@ def test_train_times_each_part_of_each_episode_and_the_runs_two_sides(tmp_path, 
     assert all((t[part].sum() > 0) == overlap for part in ("send", "wait", "worker_idle"))
     summary = history.summary()
     assert summary["main_busy_seconds"] == pytest.approx(history.wall_seconds - t["wait"].sum(), abs=0.06)
-    assert 0 < summary["physics_busy_seconds"] <= summary["main_busy_seconds"] + summary["wait_seconds"] + 0.06
+    # the physics' side: the worker's time less its waiting, or this process's physics (to 0.1 s)
+    physics = history.wall_seconds - t["worker_idle"].sum() if overlap else t["physics"].sum()
+    assert 0 < physics and summary["physics_busy_seconds"] == pytest.approx(physics, abs=0.051)
+    assert summary["physics_busy_seconds"] <= summary["main_busy_seconds"] + summary["wait_seconds"] + 0.06
     history.write_csv(tmp_path / "scores.csv")
     header = (tmp_path / "scores.csv").read_text().splitlines()[0].split(",")
     assert header[-len(rl.TIMED_PARTS):] == [f"{part}_seconds" for part in rl.TIMED_PARTS]
