@@ -4315,8 +4315,8 @@ def machine() -> dict:
     cpu = platform.processor() or platform.machine()
     with contextlib.suppress(OSError):  # Linux: the name, and on x86 which generation bears it
         with open("/proc/cpuinfo") as f:
-            fields = dict(line.split(":", 1) for line in itertools.takewhile(str.strip, f) if ":" in line)
-        fields = {key.strip(): value.strip() for key, value in fields.items()}
+            pairs = (line.split(":", 1) for line in itertools.takewhile(str.strip, f) if ":" in line)  # the first CPU's
+            fields = {key.strip(): value.strip() for key, value in pairs}
         cpu = fields.get("model name", cpu)
         if "cpu family" in fields and "model" in fields:
             cpu += f" (family {fields['cpu family']}, model {fields['model']})"
