@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import pathlib
 import re
 import subprocess
 import sys
@@ -85,7 +86,7 @@ def test_cli_train_writes_its_outputs(tmp_path):
     assert summary["overlap"] is True  # the default: the arms step in a worker process
     assert summary["max_episodes"] == 2  # what --resume goes on with
     assert summary["machine"] == rl.machine() and summary["machine"]["torch"] == torch.__version__
-    if os.path.exists("/proc/cpuinfo") and "cpu family" in open("/proc/cpuinfo").read():  # Linux on x86
+    if os.path.exists("/proc/cpuinfo") and "cpu family" in pathlib.Path("/proc/cpuinfo").read_text():  # Linux on x86
         assert re.search(r"\(family \d+, model \d+\)$", summary["machine"]["cpu"])  # which of a name's generations
     assert done.stdout.splitlines()[-2:] == [  # how to score and watch what it wrote
         f"score your agent without noise: python reacher_lib.py evaluate {tmp_path / 'agent.pt'}",
