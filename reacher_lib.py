@@ -1733,38 +1733,21 @@ ONE_ARM_MAX_EPISODES = 1500  # `train --arms 1`'s default budget
 ONE_ARM_SETTINGS = {"noise_decay": 0.9985, "warmup_steps": 20_000, "learn_every": 20, "learn_slowdown": None}
 
 
-def _finish(update: Iterator[None]) -> dict[str, float]:
-    """Run an update paused part-way (`DDPGAgent._update`) to its end; returns its losses."""
-    while True:
-        try:
-            next(update)
-        except StopIteration as end:
-            return end.value
-
-
-class _Ahead(NamedTuple):
-    """What `DDPGAgent.learn_ahead` did for a coming `step`: its updates `done`, the minibatch `index`
-    drawn for the next one, the last update's `losses`, and an update under way (`update`, paused
-    after `parts` of its critics' parts: `DDPGAgent._update`)."""
-
-    step: int
-    done: int
-    index: np.ndarray | None
-    losses: dict[str, float] | None
-    update: Iterator[None] | None = None
-    parts: int = 0
+def _exploration_noise(config: DDPGConfig, shape: tuple[int, int], seed: int):
+    """The noise `config.noise` names, for actions of `shape`."""
+    if config.noise == "gaussian":
+        return GaussianNoise(shape, sigma=config.noise_sigma, seed=seed)
+    kind = CourseOUNoise if config.noise == "course" else OUNoise
+    return kind(shape, theta=config.noise_theta, sigma=config.noise_sigma, seed=seed)
 
 
 class DDPGAgent:
     """Deep Deterministic Policy Gradient for many arms that share one actor, one critic and one buffer.
 
-    `obs_scale` (for the Reacher, OBSERVATION_SCALE) divides the networks' inputs.
-    act(obs (n, 33)) -> actions (n, 4) in [-1, 1], all arms in one forward pass;
-    step(obs, actions, rewards, next_obs, terminated) stores the n transitions and learns on the
-    configured schedule; learn(batch) is one update: the critic on `critic_loss`, the actor on
-    `actor_loss`, then the targets toward their networks (`update_targets`).
-
-    `critics` and `critic_targets` hold one critic, or two with `twin_critics` (TD3).
+    act(obs (n, 33)) -> actions (n, 4), all arms in one forward pass; step(obs, actions, rewards,
+    next_obs, terminated) stores the n transitions and learns when `learns_at` says; learn(batch) is
+    one update: `learn_critic`, `learn_actor`, `update_targets`. `obs_scale` (for the Reacher,
+    OBSERVATION_SCALE) divides the networks' inputs; `critics` holds one critic, or two (TD3).
     """
 
     #: The agent's random generators, each seeded from the agent's seed in this order (so that
@@ -1783,10 +1766,9 @@ class DDPGAgent:
         self.actor_local, self.actor_target = (Actor(obs_size, action_size, c.actor_hidden, seed=seeds["actor"], **nets)
                                                for _ in range(2))
         critic_seeds = [seeds["critic"], seeds["second_critic"]][:2 if c.twin_critics else 1]
-        self.critics, self.critic_targets = (
-            nn.ModuleList(Critic(obs_size, action_size, c.critic_hidden, seed=s, layer_norm=c.critic_layer_norm, **nets)
-                          for s in critic_seeds)
-            for _ in range(2))
+        self.critics, self.critic_targets = (nn.ModuleList(Critic(obs_size, action_size, c.critic_hidden, seed=s,
+                                                                  layer_norm=c.critic_layer_norm, **nets)
+                                                           for s in critic_seeds) for _ in range(2))
         networks = [*zip(self.critics, self.critic_targets), (self.actor_local, self.actor_target)]
         for local, target in networks:
             hard_update(local, target)
@@ -1799,23 +1781,17 @@ class DDPGAgent:
         # experience, exploration and the generators they draw from
         self.buffer = ReplayBuffer(c.buffer_size, obs_size, action_size, seed=seeds["buffer"])
         self.n_step_returns = NStepReturns(c.n_step, c.gamma)
-        shape = (num_arms, action_size)
-        if c.noise == "gaussian":
-            self.noise = GaussianNoise(shape, sigma=c.noise_sigma, seed=seeds["noise"])
-        else:
-            kind = CourseOUNoise if c.noise == "course" else OUNoise
-            self.noise = kind(shape, theta=c.noise_theta, sigma=c.noise_sigma, seed=seeds["noise"])
+        self.noise = _exploration_noise(c, (num_arms, action_size), seeds["noise"])
         self._warmup_rng = np.random.default_rng(seeds["warmup"])
         self._smoothing_rng = _generator(seeds["target_smoothing"])  # TD3's noise on the target's actions
         # counters and schedules
-        self.steps = 0  # environment steps seen by `step`
+        self.steps = 0  # environment steps stored
         self.updates = 0  # learning updates done
         self.episodes = 0  # calls of `reset`
         self.learning_interval = c.learning_interval(1)  # steps between learning phases, this episode
         self.learn_seconds = 0.0  # time spent learning in `step`: a hook for timing
-        self._last_actor_loss = 0.0
-        self._batch_q: torch.Tensor | None = None  # the first critic's Q of the batch, set by critic_loss
-        self._ahead: _Ahead | None = None  # what `learn_ahead` did for a coming step
+        self.last_actor_loss = 0.0  # the actor's loss at its last step (TD3's policy_delay skips some updates)
+        self._batch_q: tuple[Batch, torch.Tensor] | None = None  # the last critic_loss's Q(s, a), for `mean_q`
 
     def reset(self) -> None:
         """Start an episode: set this episode's noise scale and learning interval, restart the noise."""
@@ -1824,10 +1800,6 @@ class DDPGAgent:
         self.learning_interval = self.config.learning_interval(self.episodes)
         self.noise.reset()
         self.n_step_returns.reset()
-        if self._ahead is not None and self._ahead.update is not None:
-            raise RuntimeError("an update was started ahead for a step of the episode that ended:"
-                               " learn_ahead(steps_left) must say how many steps the episode has left")
-        self._ahead = None
 
     def act(self, obs, explore: bool = True) -> np.ndarray:
         """Actions (n, 4) in [-1, 1] for observations (n, 33); with `explore`, plus noise (uniform
@@ -1839,120 +1811,63 @@ class DDPGAgent:
             raise ValueError(f"exploring needs one row per arm, ({self.num_arms}, {self.obs_size}); got {obs.shape}")
         if explore and self.steps < self.config.warmup_steps:
             return self._warmup_rng.uniform(-1.0, 1.0, (self.num_arms, self.action_size)).astype(np.float32)
-        if self.config.batch_norm:
-            self.actor_local.eval()  # batch norm uses its running statistics when acting
+        self.actor_local.eval()  # batch norm, if any, uses its running statistics when acting
         with torch.no_grad():
             actions = self.actor_local(torch.from_numpy(obs)).numpy()
-        if self.config.batch_norm:
-            self.actor_local.train()
+        self.actor_local.train()
         if explore:
             actions = actions + self.noise.sample()
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
 
     def step(self, obs, actions, rewards, next_obs, terminated, truncated=None) -> dict[str, float] | None:
-        """Store the arms' transitions (as n-step ones, `NStepReturns`); learn when the schedule
-        says. Returns the last update's losses, if there was one. `truncated` matters only with
-        `truncation_as_terminal` (the course's mistake, for comparison)."""
-        c = self.config
-        if c.truncation_as_terminal and truncated is not None:
+        """Store the arms' step (`store`); when `learns_at` says, make `learn_times` updates on
+        minibatches sampled from the buffer. Returns the last update's losses, if there was one."""
+        self.store(obs, actions, rewards, next_obs, terminated, truncated)
+        if not self.learns_at(self.steps, len(self.buffer)):
+            return None
+        start, losses = time.perf_counter(), None
+        for _ in range(self.config.learn_times):
+            losses = self.learn(self.buffer.sample(self.config.batch_size))
+        self.learn_seconds += time.perf_counter() - start
+        return losses
+
+    def store(self, obs, actions, rewards, next_obs, terminated, truncated=None) -> None:
+        """Put the arms' step in the buffer as n-step transitions (`NStepReturns`) and count it.
+        `truncated` matters only with `truncation_as_terminal` (the course's mistake, for comparison)."""
+        if self.config.truncation_as_terminal and truncated is not None:
             terminated = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
         transition = self.n_step_returns.push(obs, actions, rewards, next_obs, terminated)
         if transition is not None:
             self.buffer.add(*transition)
         self.steps += 1
-        if not self._learns_at(self.steps, len(self.buffer)):
-            return None
-        start = time.perf_counter()
-        ahead, self._ahead = self._ahead, None
-        done, index, losses = self._started(ahead, self.steps)
-        for _ in range(done, c.learn_times):
-            losses = self.learn(self.buffer.sample(c.batch_size) if index is None else self.buffer.gather(index))
-            index = None
-        self.learn_seconds += time.perf_counter() - start
-        return losses
 
-    def _learns_at(self, steps: int, buffered: int) -> bool:
-        """Whether `step` learns at its `steps`-th call with `buffered` transitions in the buffer."""
+    def learns_at(self, steps: int, buffered: int) -> bool:
+        """Whether `step` learns at step `steps` with `buffered` transitions: after warm-up, each learning_interval."""
         c = self.config
         return steps > c.warmup_steps and buffered >= c.batch_size and steps % self.learning_interval == 0
 
-    def learn_ahead(self, steps_left: int = 0) -> bool:
-        """The overlapped loop's head start (`EnvWorker.rollout`): while the arms take a step, do the
-        updates that `step` will do once that step is stored, as far as their minibatches hold
-        none of the transitions it will store (which are not there yet); `step` does the rest.
-        Every update, minibatch and draw is the one `step` alone makes: only the time differs.
+    # -- one update, in its named steps ------------------------------------------------------------
 
-        A step that learns nothing leaves its physics' time free. If the episode's next update
-        comes within its `steps_left` (the steps after this one), it draws that update's minibatch
-        and, once its transitions are stored, does one of the update's critics' parts
-        (`_update`), one a step; the actor's part waits for the update's own step. The critics
-        are not used in acting, so the actions are those of the plain loop.
+    def learn(self, batch: Batch) -> dict[str, float]:
+        """One DDPG update from a minibatch: the critic's step, then the actor's on the updated
+        critic, then the targets'. With TD3's `policy_delay` the actor and the targets learn once
+        per that many updates. Returns {'critic_loss': ..., 'actor_loss': ..., 'mean_q': ...}."""
+        critic_loss, mean_q = self.learn_critic(batch)
+        if self.updates % self.config.policy_delay == 0:
+            self.last_actor_loss = self.learn_actor(batch)
+            self.update_targets()
+        return {"critic_loss": critic_loss, "actor_loss": self.last_actor_loss, "mean_q": mean_q}
 
-        Returns True when acting on the coming observation needs nothing that storing the step
-        does: its updates are all done and the warm-up is over (`act` then decides as it would
-        after `step`), so the loop may send the arms their next actions first."""
-        c, pending, self._ahead = self.config, self._ahead, None
-        if type(self.buffer) is not ReplayBuffer:  # a buffer of one's own: `step` does the learning
-            return False
-        coming, ready = self.steps + 1, self.n_step_returns.returns_next()
-        slots, buffered = self.buffer.next_slots(self.num_arms if ready else 0)
-        start = time.perf_counter()
-        if not self._learns_at(coming, buffered):
-            if ready and c.learn_times == 1 and type(self).learn is DDPGAgent.learn:
-                self._ahead = self._critics_ahead(pending, coming, steps_left)
-                if self._ahead is not None:
-                    self.learn_seconds += time.perf_counter() - start
-            return self.steps >= c.warmup_steps
-        done, index, losses = self._started(pending, coming)  # drawn, and perhaps partly learnt, before
-        while done < c.learn_times:
-            index = self.buffer.draw(c.batch_size, buffered) if index is None else index
-            if np.isin(index, slots).any():  # it needs the coming step: `step` learns from it
-                break
-            losses, index, done = self.learn(self.buffer.gather(index)), None, done + 1
-        self._ahead = _Ahead(coming, done, index, losses)
-        self.learn_seconds += time.perf_counter() - start
-        return done == c.learn_times
-
-    def _started(self, ahead: "_Ahead | None", step: int) -> tuple[int, np.ndarray | None, dict | None]:
-        """What `learn_ahead` started for `step`: the updates done, a minibatch drawn for the next,
-        the last losses; an update under way is finished now."""
-        if ahead is None or ahead.step != step:
-            return 0, None, None
-        if ahead.update is not None:
-            return 1, None, _finish(ahead.update)
-        return ahead.done, ahead.index, ahead.losses
-
-    def _critics_ahead(self, pending: "_Ahead | None", coming: int, steps_left: int) -> "_Ahead | None":
-        """While the arms take step `coming`, which learns nothing (`learn_ahead`): draw the minibatch
-        of the episode's next update, unless `pending` holds it, and once its transitions are all
-        stored, run the next of that update's critics' parts. Called only while every step stores a
-        transition per arm (`NStepReturns.returns_next`)."""
-        if pending is None:
-            then = coming - coming % self.learning_interval + self.learning_interval
-            if then - coming > steps_left:  # the episode ends first
-                return None
-            _, buffered = self.buffer.next_slots((then - self.steps) * self.num_arms)
-            if not self._learns_at(then, buffered):
-                return None
-            pending = _Ahead(then, 0, self.buffer.draw(self.config.batch_size, buffered), None)
-        if pending.update is None:
-            slots, _ = self.buffer.next_slots((pending.step - self.steps) * self.num_arms)  # still to come
-            if np.isin(pending.index, slots).any():
-                return pending
-            pending = _Ahead(pending.step, 0, None, None, self._update(self.buffer.gather(pending.index)))
-        if pending.parts < self.CRITIC_PARTS:
-            next(pending.update)
-            pending = _Ahead(pending.step, 0, None, None, pending.update, pending.parts + 1)
-        return pending
-
-    # -- one update, in its named parts ----------------------------------------------------------
+    def learn_critic(self, batch: Batch) -> tuple[float, float]:
+        """The critics' step down `critic_loss`; returns the loss and `mean_q` of the batch."""
+        loss = self.critic_loss(batch)
+        mean_q = self.mean_q(batch)
+        self.step_critic(loss)
+        return loss.item(), mean_q
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
-        """Sum over the critics of the mean of (Q(s, a) - y)^2, y the TD target of the target networks.
-
-        y = r + discount * (1 - terminated) * min over critics of Q'(s', mu'(s')), without gradient.
-        Only a real terminal state stops bootstrapping; the time limit does not.
-        """
+        """Sum over the critics of the mean of (Q(s, a) - y)^2, y = r + discount * (1 - terminated) *
+        min over critics of Q'(s', mu'(s')) from the target networks, without gradient (`td_target`)."""
         c = self.config
         with torch.no_grad():
             next_actions = self.actor_target(batch.next_obs)
@@ -1964,9 +1879,34 @@ class DDPGAgent:
                                                       for target in self.critic_targets])
             target = td_target(batch.rewards, next_q, batch.terminated, batch.discounts)
         q = [critic(batch.obs, batch.actions).squeeze(1) for critic in self.critics]
-        self._batch_q = q[0].detach()  # for `learn`'s mean_q, without a further forward
+        self._batch_q = batch, q[0].detach()
         losses = [F.mse_loss(x, target) for x in q]
         return sum(losses[1:], losses[0])
+
+    def mean_q(self, batch: Batch) -> float:
+        """The first critic's mean Q(s, a) of the batch: what it believes the transitions are worth
+        (CleanRL logs it as qf1_values). Taken from `critic_loss` when it has just seen the batch."""
+        if self._batch_q is not None and self._batch_q[0] is batch:
+            return self._batch_q[1].mean().item()
+        with torch.no_grad():  # a critic_loss of one's own
+            return self.critics[0](batch.obs, batch.actions).mean().item()
+
+    def step_critic(self, loss: torch.Tensor) -> None:
+        """One step of the critics' optimiser down `loss`, the gradient's norm clipped to grad_clip."""
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip is not None:
+            nn.utils.clip_grad_norm_(self._critic_params, self.config.grad_clip, foreach=True)
+        self.critic_optimizer.step()
+        self.updates += 1
+
+    def learn_actor(self, batch: Batch) -> float:
+        """The actor's step down `actor_loss`; returns the loss."""
+        loss = self.actor_loss(batch)
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        loss.backward(inputs=self._actor_params)  # the actor's gradient only: the critic is not learning here
+        self.actor_optimizer.step()
+        return loss.item()
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         """-mean Q(s, mu(s)) of the first critic, plus action_l2 * mean(mu(s)**2): descending it
@@ -1981,112 +1921,15 @@ class DDPGAgent:
         """Move every target network tau of the way toward its network (`soft_update`, all at once)."""
         _polyak(self._target_pairs, self.config.tau)
 
-    def learn(self, batch: Batch) -> dict[str, float]:
-        """One DDPG update from a minibatch; returns {'critic_loss': ..., 'actor_loss': ...,
-        'mean_q': ...}, mean_q the first critic's mean Q(s, a) of the batch before the update.
-
-        The critics step on `critic_loss`; every `policy_delay` updates (1: every update) the actor
-        steps on `actor_loss` and the targets follow (`update_targets`).
-        """
-        return _finish(self._update(batch))
-
-    #: The parts of an update (`_update`) that touch only the critics: the overlapped loop may run
-    #: them while the arms take the steps before the update's own.
-    CRITIC_PARTS = 2
-
-    def _update(self, batch: Batch) -> Iterator[None]:
-        """`learn`, pausing after each of its CRITIC_PARTS: the critics' loss, then their step. What
-        follows (the actor's step and the targets') changes the actions. Returns the losses."""
-        self._batch_q = None
-        critic_loss = self.critic_loss(batch)
-        if self._batch_q is None:  # a critic_loss of one's own: ask the critic
-            with torch.no_grad():
-                self._batch_q = self.critics[0](batch.obs, batch.actions)
-        mean_q = self._batch_q.mean().item()  # what the critic believes of the batch, as CleanRL logs qf1_values
-        yield
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        if self.config.grad_clip is not None:
-            nn.utils.clip_grad_norm_(self._critic_params, self.config.grad_clip, foreach=True)
-        self.critic_optimizer.step()
-        self.updates += 1
-        yield
-        if self.updates % self.config.policy_delay == 0:
-            actor_loss = self.actor_loss(batch)
-            # Gradients for the actor's parameters only: the critic is not being trained here.
-            for param, grad in zip(self._actor_params, torch.autograd.grad(actor_loss, self._actor_params)):
-                param.grad = grad
-            self.actor_optimizer.step()
-            self.update_targets()
-            self._last_actor_loss = actor_loss.item()
-        return {"critic_loss": critic_loss.item(), "actor_loss": self._last_actor_loss, "mean_q": mean_q}
-
-    # -- checkpoints: the agent's file format is written and read here alone ----------------------
-
-    FORMAT = "reacher_lib.DDPGAgent/2"  # 2: critics as lists
+    # -- checkpoints (their format: `_agent_state`, after the class) ------------------------------
 
     def state_dict(self, optimizers: bool = True) -> dict:
         """Networks, optimisers (unless `optimizers=False`), noise and counters: all but the replay buffer."""
-        state = {
-            "format": self.FORMAT,
-            "dynamics": DYNAMICS_VERSION,
-            "sizes": [self.obs_size, self.action_size, self.num_arms],
-            "config": dataclasses.asdict(self.config),
-            "actor_local": self.actor_local.state_dict(), "actor_target": self.actor_target.state_dict(),
-            "critics": [m.state_dict() for m in self.critics],
-            "critic_targets": [m.state_dict() for m in self.critic_targets],
-            "noise_state": torch.as_tensor(getattr(self.noise, "state", np.zeros(0))),
-            "counters": [self.steps, self.updates, self.episodes],
-            "seed": self.seed,
-        }
-        if optimizers:  # without them half the size: enough to act, evaluate, or train on with fresh optimisers
-            state.update(actor_optimizer=self.actor_optimizer.state_dict(),
-                         critic_optimizer=self.critic_optimizer.state_dict())
-        return state
+        return _agent_state(self, optimizers)
 
     def load_state_dict(self, state: dict) -> None:
         """Load what `state_dict` gave (or a training run's checkpoint, which holds it)."""
-        self._check_state(state)
-        try:
-            self.actor_local.load_state_dict(state["actor_local"])
-            self.actor_target.load_state_dict(state["actor_target"])
-            for modules, key in ((self.critics, "critics"), (self.critic_targets, "critic_targets")):
-                for module, saved in zip(modules, state[key], strict=True):
-                    module.load_state_dict(saved)
-        except RuntimeError as exc:  # torch names the tensors whose shapes differ
-            lines = str(exc).splitlines()
-            raise ValueError("the checkpoint's network shapes do not match this agent's: "
-                             + " ".join(line.strip() for line in lines[1:3])) from None
-        if "actor_optimizer" in state:
-            self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-            self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        if hasattr(self.noise, "state") and state["noise_state"].shape == self.noise.state.shape:
-            self.noise.state = state["noise_state"].numpy().copy()
-        self.steps, self.updates, self.episodes = (int(v) for v in state["counters"])
-        self.learning_interval = self.config.learning_interval(max(1, self.episodes))
-
-    @classmethod
-    def _check_format(cls, state: dict) -> None:
-        """A ValueError unless `state` is an agent's state of this format and dynamics."""
-        if not isinstance(state, dict) or state.get("format") != cls.FORMAT:
-            older = isinstance(state, dict) and str(state.get("format", "")).startswith("reacher_lib.")
-            raise ValueError("the checkpoint was written by an older reacher_lib: retrain it with"
-                             " `python reacher_lib.py train`" if older else "not a reacher_lib DDPGAgent checkpoint")
-        if state.get("dynamics", 0) != DYNAMICS_VERSION:
-            raise ValueError(f"the checkpoint was trained on the Reacher's dynamics version {state.get('dynamics', 0)};"
-                             f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm, in PhysX's order): retrain"
-                             " it with `python reacher_lib.py train`")
-
-    def _check_state(self, state: dict) -> None:
-        """A ValueError saying why `state` cannot be loaded into this agent, if it cannot."""
-        self._check_format(state)
-        sizes = [self.obs_size, self.action_size, self.num_arms]
-        if list(state["sizes"]) != sizes:
-            raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
-                             f" this agent has {tuple(sizes)}")
-        if len(state["critics"]) != len(self.critics):
-            raise ValueError(f"the checkpoint has {len(state['critics'])} critic(s), this agent"
-                             f" {len(self.critics)}: was it saved with another DDPGConfig (twin_critics)?")
+        _load_agent_state(self, state)
 
     def save(self, path: str | os.PathLike, optimizers: bool = True) -> None:
         """Write a checkpoint atomically: to a temporary file first, then renamed over `path`."""
@@ -2095,15 +1938,12 @@ class DDPGAgent:
     def load(self, path: str | os.PathLike) -> None:
         """Load a checkpoint written by `save` or by `train` (tensors only: loading cannot run code)."""
         state = _load_checkpoint(path)
-        try:
+        with _naming(path):
             self.load_state_dict(state)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
 
     @classmethod
     def for_env(cls, env: ReacherEnv, config: DDPGConfig | None = None, seed: int | None = None) -> "DDPGAgent":
-        """An agent sized for `env`, its inputs scaled by the environment's `observation_scale`
-        (unless `config.input_scaling` is False)."""
+        """An agent sized for `env`, its inputs scaled by `env.observation_scale` (unless `config.input_scaling` is False)."""
         config = DDPGConfig() if config is None else config
         return cls(env.observation_size, env.action_size, env.num_arms, config, seed=seed,
                    obs_scale=env.observation_scale if config.input_scaling else None)
@@ -2114,15 +1954,88 @@ class DDPGAgent:
         its generators start from `seed`, or else from the seed the checkpoint records (its
         replay buffer starts empty: checkpoints do not hold it)."""
         state = _load_checkpoint(path)
-        try:
-            cls._check_format(state)
+        with _naming(path):
+            _check_agent_state(state)
             seed = state.get("seed") if seed is None else seed  # None: a checkpoint that holds no seed
             # A checkpoint whose config has no action_l2 was trained without the penalty.
             agent = cls(*state["sizes"], DDPGConfig(**{"action_l2": 0.0, **state["config"]}), seed=seed)
             agent.load_state_dict(state)
-        except ValueError as exc:
-            raise ValueError(f"{path}: {exc}") from None
         return agent
+
+
+# -- the agent's checkpoints: its file format is written and read here alone ----------------------
+
+AGENT_FORMAT = "reacher_lib.DDPGAgent/2"  # 2: critics as lists
+
+
+@contextlib.contextmanager
+def _naming(path: str | os.PathLike) -> Iterator[None]:
+    """A ValueError raised inside says which file it is about."""
+    try:
+        yield
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def _agent_state(agent: "DDPGAgent", optimizers: bool) -> dict:
+    """`DDPGAgent.state_dict`."""
+    state = {
+        "format": AGENT_FORMAT,
+        "dynamics": DYNAMICS_VERSION,
+        "sizes": [agent.obs_size, agent.action_size, agent.num_arms],
+        "config": dataclasses.asdict(agent.config),
+        "actor_local": agent.actor_local.state_dict(), "actor_target": agent.actor_target.state_dict(),
+        "critics": [m.state_dict() for m in agent.critics],
+        "critic_targets": [m.state_dict() for m in agent.critic_targets],
+        "noise_state": torch.as_tensor(getattr(agent.noise, "state", np.zeros(0))),
+        "counters": [agent.steps, agent.updates, agent.episodes],
+        "seed": agent.seed,
+    }
+    if optimizers:  # without them half the size: enough to act, evaluate, or train on with fresh optimisers
+        state.update(actor_optimizer=agent.actor_optimizer.state_dict(),
+                     critic_optimizer=agent.critic_optimizer.state_dict())
+    return state
+
+
+def _load_agent_state(agent: "DDPGAgent", state: dict) -> None:
+    """`DDPGAgent.load_state_dict`."""
+    _check_agent_state(state, [agent.obs_size, agent.action_size, agent.num_arms], len(agent.critics))
+    try:
+        agent.actor_local.load_state_dict(state["actor_local"])
+        agent.actor_target.load_state_dict(state["actor_target"])
+        for modules, key in ((agent.critics, "critics"), (agent.critic_targets, "critic_targets")):
+            for module, saved in zip(modules, state[key], strict=True):
+                module.load_state_dict(saved)
+    except RuntimeError as exc:  # torch names the tensors whose shapes differ
+        lines = str(exc).splitlines()
+        raise ValueError("the checkpoint's network shapes do not match this agent's: "
+                         + " ".join(line.strip() for line in lines[1:3])) from None
+    if "actor_optimizer" in state:
+        agent.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        agent.critic_optimizer.load_state_dict(state["critic_optimizer"])
+    if hasattr(agent.noise, "state") and state["noise_state"].shape == agent.noise.state.shape:
+        agent.noise.state = state["noise_state"].numpy().copy()
+    agent.steps, agent.updates, agent.episodes = (int(v) for v in state["counters"])
+    agent.learning_interval = agent.config.learning_interval(max(1, agent.episodes))
+
+
+def _check_agent_state(state: dict, sizes: list[int] | None = None, critics: int | None = None) -> None:
+    """A ValueError saying why `state` is not a DDPGAgent's of this format and dynamics, or (given
+    them) not one for these sizes (obs_size, action_size, num_arms) and number of critics."""
+    if not isinstance(state, dict) or state.get("format") != AGENT_FORMAT:
+        older = isinstance(state, dict) and str(state.get("format", "")).startswith("reacher_lib.")
+        raise ValueError("the checkpoint was written by an older reacher_lib: retrain it with"
+                         " `python reacher_lib.py train`" if older else "not a reacher_lib DDPGAgent checkpoint")
+    if state.get("dynamics", 0) != DYNAMICS_VERSION:
+        raise ValueError(f"the checkpoint was trained on the Reacher's dynamics version {state.get('dynamics', 0)};"
+                         f" this reacher_lib simulates version {DYNAMICS_VERSION} (the original's arm, in PhysX's order): retrain"
+                         " it with `python reacher_lib.py train`")
+    if sizes is not None and list(state["sizes"]) != sizes:
+        raise ValueError(f"the checkpoint is for (obs_size, action_size, num_arms) = {tuple(state['sizes'])},"
+                         f" this agent has {tuple(sizes)}")
+    if critics is not None and len(state["critics"]) != critics:
+        raise ValueError(f"the checkpoint has {len(state['critics'])} critic(s), this agent"
+                         f" {critics}: was it saved with another DDPGConfig (twin_critics)?")
 
 
 def _atomic_torch_save(obj, path: str | os.PathLike) -> None:
@@ -2481,7 +2394,7 @@ class EnvWorker:
     def rollout(self, policy: Callable[[np.ndarray], np.ndarray], seed: int | None = None,
                 while_stepping: Callable[[int], bool] | None = None) -> Iterator[Transition]:
         """One episode as `rollout` yields it, step for step, calling `while_stepping(steps_left)`
-        (`train`: the agent's `learn_ahead`; `steps_left`: the episode's steps after this one) while
+        (`train`: `HeadStart.learn_ahead`; `steps_left`: the episode's steps after this one) while
         each step's physics runs in the worker. When that returns True, the arms get their next
         actions before the step is yielded, so that they move while the caller stores it: `policy`
         must then need nothing of what the caller does with the step."""
@@ -2535,6 +2448,145 @@ class EnvWorker:
         self.close()
 
 
+class _Ahead(NamedTuple):
+    """What the head start did for the agent's coming step `step`: its updates `done`, the minibatch
+    `index` drawn for the next one, the last update's `losses`; or, for an update it began early,
+    that update's `batch`, its critic's `loss` and `mean_q`, and whether the critic has `stepped`."""
+
+    step: int
+    done: int = 0
+    index: np.ndarray | None = None
+    losses: dict[str, float] | None = None
+    batch: Batch | None = None
+    loss: torch.Tensor | None = None
+    mean_q: float = math.nan
+    stepped: bool = False
+
+
+class HeadStart:
+    """The overlapped loop's head start: while the worker steps the arms, the learning that storing
+    the step will ask of the agent, done before it, through the agent's own steps.
+
+    `learn_ahead(steps_left)` runs while the arms take a step (`EnvWorker.rollout`): each update
+    that the step will schedule (`agent.learns_at`) whose minibatch, drawn now, holds none of the
+    transitions the step will store. A step that schedules none does a part of the critic's work of
+    the episode's next update, once its minibatch is all stored: its loss (`agent.critic_loss`),
+    then at the next such step its optimiser step (`agent.step_critic`); its actor's step waits for
+    the update's own step (the critic is not used in acting). `step(...)` then stores the step
+    through the agent (`agent.store`) and does the updates left. Every update, minibatch and draw is
+    the one `agent.step` alone makes, in the same order: only the time differs.
+    """
+
+    def __init__(self, agent: DDPGAgent) -> None:
+        self.agent = agent
+        self.learn_seconds = 0.0  # the time spent learning, ahead or not
+        self.ahead: _Ahead | None = None
+        # the critic's parts early only where the agent's update is the library's
+        self.in_parts = all(getattr(type(agent), name) is getattr(DDPGAgent, name) for name in ("learn", "learn_critic"))
+
+    @classmethod
+    def for_agent(cls, agent) -> "HeadStart | None":
+        """A head start for `agent`, or None for an agent whose step or buffer is not the library's
+        (then `step` does all the learning, after the physics)."""
+        if not isinstance(agent, DDPGAgent) or type(agent).step is not DDPGAgent.step:
+            return None
+        return cls(agent) if type(agent.buffer) is ReplayBuffer else None
+
+    def reset(self) -> None:
+        """Start an episode (`agent.reset`); no update begun early is left from the last one."""
+        if self.ahead is not None and self.ahead.batch is not None:
+            raise RuntimeError("an update was begun early for a step of the episode that ended:"
+                               " learn_ahead(steps_left) must say how many steps the episode has left")
+        self.ahead = None
+        self.agent.reset()
+
+    def learn_ahead(self, steps_left: int = 0) -> bool:
+        """While the arms take the agent's coming step, learn what can be learnt before it is stored;
+        `steps_left`: the episode's steps after it. Returns True when acting on the coming
+        observation needs nothing that storing the step does (its updates all done and the warm-up
+        over: `act` then decides as it would after `step`), so that the loop may send the arms their
+        next actions first."""
+        agent, c, pending, self.ahead = self.agent, self.agent.config, self.ahead, None
+        coming, ready = agent.steps + 1, agent.n_step_returns.returns_next()
+        slots, buffered = agent.buffer.next_slots(agent.num_arms if ready else 0)
+        start = time.perf_counter()
+        if not agent.learns_at(coming, buffered):
+            if ready and c.learn_times == 1 and self.in_parts:
+                self.ahead = self._critic_part(pending, coming, steps_left)
+                if self.ahead is not None:
+                    self.learn_seconds += time.perf_counter() - start
+            return agent.steps >= c.warmup_steps
+        done, index, losses = self._begun(pending, coming)
+        while done < c.learn_times:
+            index = agent.buffer.draw(c.batch_size, buffered) if index is None else index
+            if np.isin(index, slots).any():  # it needs the coming step: `step` learns from it
+                break
+            losses, index, done = agent.learn(agent.buffer.gather(index)), None, done + 1
+        self.ahead = _Ahead(coming, done, index, losses)
+        self.learn_seconds += time.perf_counter() - start
+        return done == c.learn_times
+
+    def step(self, obs, actions, rewards, next_obs, terminated, truncated=None) -> dict[str, float] | None:
+        """`agent.step`: store the step through the agent, then make the updates it schedules that
+        `learn_ahead` left. Returns the last update's losses, if there was one."""
+        agent, c = self.agent, self.agent.config
+        agent.store(obs, actions, rewards, next_obs, terminated, truncated)
+        if not agent.learns_at(agent.steps, len(agent.buffer)):
+            return None
+        start, ahead, self.ahead = time.perf_counter(), self.ahead, None
+        done, index, losses = self._begun(ahead, agent.steps)
+        for _ in range(done, c.learn_times):
+            losses = agent.learn(agent.buffer.sample(c.batch_size) if index is None else agent.buffer.gather(index))
+            index = None
+        self.learn_seconds += time.perf_counter() - start
+        return losses
+
+    def _begun(self, ahead: _Ahead | None, step: int) -> tuple[int, np.ndarray | None, dict | None]:
+        """What was begun for `step`: the updates done, a minibatch drawn for the next, the last
+        losses; an update begun in parts is finished now."""
+        if ahead is None or ahead.step != step:
+            return 0, None, None
+        if ahead.batch is not None:
+            return 1, None, self._finish(ahead)
+        return ahead.done, ahead.index, ahead.losses
+
+    def _critic_part(self, pending: _Ahead | None, coming: int, steps_left: int) -> _Ahead | None:
+        """While the arms take step `coming`, which learns nothing: draw the minibatch of the
+        episode's next update, unless `pending` holds it, and once its transitions are all stored,
+        do the next of its critic's parts. Called only while every step stores a transition per arm
+        (`NStepReturns.returns_next`)."""
+        agent = self.agent
+        if pending is None:
+            then = coming - coming % agent.learning_interval + agent.learning_interval
+            if then - coming > steps_left:  # the episode ends first
+                return None
+            _, buffered = agent.buffer.next_slots((then - agent.steps) * agent.num_arms)
+            if not agent.learns_at(then, buffered):
+                return None
+            pending = _Ahead(then, index=agent.buffer.draw(agent.config.batch_size, buffered))
+        if pending.batch is None:
+            slots, _ = agent.buffer.next_slots((pending.step - agent.steps) * agent.num_arms)  # still to come
+            if np.isin(pending.index, slots).any():
+                return pending
+            batch = agent.buffer.gather(pending.index)
+            loss = agent.critic_loss(batch)
+            return _Ahead(pending.step, batch=batch, loss=loss, mean_q=agent.mean_q(batch))
+        if not pending.stepped:
+            agent.step_critic(pending.loss)
+            return pending._replace(stepped=True)
+        return pending
+
+    def _finish(self, begun: _Ahead) -> dict[str, float]:
+        """The rest of an update begun in parts, as `agent.learn` ends it."""
+        agent = self.agent
+        if not begun.stepped:
+            agent.step_critic(begun.loss)
+        if agent.updates % agent.config.policy_delay == 0:
+            agent.last_actor_loss = agent.learn_actor(begun.batch)
+            agent.update_targets()
+        return {"critic_loss": begun.loss.item(), "actor_loss": agent.last_actor_loss, "mean_q": begun.mean_q}
+
+
 def _resume_run(checkpoint: str | os.PathLike | None, agent: DDPGAgent, tracker: ScoreTracker
                 ) -> tuple[list[np.ndarray], dict, list[float], list[float], list[np.ndarray]]:
     """Load the training run in `checkpoint` into `agent` and `tracker`; return the run so far: its
@@ -2551,29 +2603,29 @@ def _resume_run(checkpoint: str | os.PathLike | None, agent: DDPGAgent, tracker:
             list(before.pop("timings")))
 
 
-def _training_rollout(env: ReacherEnv, worker: EnvWorker | None, agent) -> Callable:
-    """How a training episode moves the arms: `rollout` in this process, or the worker's, the agent
-    learning ahead (if it can) while each step's physics runs."""
+def _training_rollout(env: ReacherEnv, worker: EnvWorker | None, head_start: HeadStart | None) -> Callable:
+    """How a training episode moves the arms: `rollout` in this process, or the worker's, with the
+    head start (if any) learning while each step's physics runs."""
     if worker is None:
         return functools.partial(rollout, env)
-    return functools.partial(worker.rollout, while_stepping=getattr(agent, "learn_ahead", None))
+    return functools.partial(worker.rollout, while_stepping=head_start.learn_ahead if head_start else None)
 
 
-def _clocks(agent: DDPGAgent, physics, acting: float = 0.0, storing: float = 0.0) -> np.ndarray:
+def _clocks(learner, physics, acting: float = 0.0, storing: float = 0.0) -> np.ndarray:
     """The running totals whose differences over an episode are its TIMED_PARTS (acting and
     storing, which `_train_episode` times itself, as given)."""
-    return np.array([time.perf_counter(), physics.step_seconds, acting, agent.learn_seconds, storing,
+    return np.array([time.perf_counter(), physics.step_seconds, acting, learner.learn_seconds, storing,
                      *(getattr(physics, name, 0.0) for name in ("send_seconds", "wait_seconds", "idle_seconds"))])
 
 
-def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: int,
+def _train_episode(episode: Callable, agent: DDPGAgent, learner, num_arms: int, number: int,
                    checkpoint: str | os.PathLike | None, physics) -> tuple[np.ndarray, float, float, np.ndarray]:
     """One training episode (`number`, from 1): every step the arms act on the agent's noisy
-    actions, and the agent stores the transitions and learns on its schedule. Returns the arms'
-    scores, the episode's mean critic loss and mean Q over its updates (NaN without updates), and
-    the seconds of each of its TIMED_PARTS (`physics`: the env or worker that steps the arms).
-    A NaN or inf loss raises a RuntimeError."""
-    before = _clocks(agent, physics)
+    actions, and the `learner` (the agent, or its head start) stores the transitions and learns on
+    the agent's schedule. Returns the arms' scores, the episode's mean critic loss and mean Q over
+    its updates (NaN without updates), and the seconds of each of its TIMED_PARTS (`physics`: the
+    env or worker that steps the arms). A NaN or inf loss raises a RuntimeError."""
+    before = _clocks(learner, physics)
     acting = storing = 0.0
 
     def act(obs: np.ndarray) -> np.ndarray:
@@ -2583,12 +2635,12 @@ def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: i
         acting += time.perf_counter() - start
         return actions
 
-    agent.reset()
+    learner.reset()
     arm_scores, sums, learned = np.zeros(num_arms), np.zeros(2), 0
     for step in episode(act):
-        start, learning = time.perf_counter(), agent.learn_seconds
-        losses = agent.step(*step)
-        storing += time.perf_counter() - start - (agent.learn_seconds - learning)
+        start, learning = time.perf_counter(), learner.learn_seconds
+        losses = learner.step(*step)
+        storing += time.perf_counter() - start - (learner.learn_seconds - learning)
         if losses is not None:
             if not all(math.isfinite(v) for v in losses.values()):
                 kept = f"; the last good checkpoint is {checkpoint}" if checkpoint is not None else ""
@@ -2598,7 +2650,7 @@ def _train_episode(episode: Callable, agent: DDPGAgent, num_arms: int, number: i
             learned += 1
         arm_scores += step.rewards
     critic_loss, mean_q = sums / learned if learned else (math.nan, math.nan)
-    return arm_scores, float(critic_loss), float(mean_q), _clocks(agent, physics, acting, storing) - before
+    return arm_scores, float(critic_loss), float(mean_q), _clocks(learner, physics, acting, storing) - before
 
 
 def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *,
@@ -2609,10 +2661,10 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
 
     Every step, all arms act in one forward pass and their transitions go to the one shared
     buffer. With `overlap` (the default) a copy of `env` steps in a worker process (`EnvWorker`)
-    while this one learns: while the arms take step t, the agent does the updates that step t
-    will schedule whose minibatches do not hold its transitions (`DDPGAgent.learn_ahead`), and
-    the rest once it is stored; a step that schedules none does a part of the critics' work of
-    the episode's next update. Every update and draw is the plain loop's, so both loops make the
+    while this one learns: while the arms take step t, the head start (`HeadStart`) does the
+    updates that step t will schedule whose minibatches do not hold its transitions, and the rest
+    once it is stored; a step that schedules none does a part of the critic's work of the
+    episode's next update. Every update and draw is the plain loop's, so both loops make the
     same run from the same seeds (with the same torch threads); only the time differs.
     `overlap=False` is the plain loop, one thing at a time (`rollout`), as the notebooks teach it.
 
@@ -2639,7 +2691,9 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     threads = torch.get_num_threads()  # restored at the end
     torch.set_num_threads(torch_threads or learner_threads(overlap))
     physics = worker or env  # whichever steps the arms keeps the time spent in env.step
-    episode = _training_rollout(env, worker, agent)
+    head_start = HeadStart.for_agent(agent) if overlap else None
+    learner = head_start or agent  # what stores each step and learns
+    episode = _training_rollout(env, worker, head_start)
     start, physics_start, steps_start = time.perf_counter(), physics.step_seconds, agent.steps
 
     def history(interrupted: bool = False) -> TrainingHistory:
@@ -2658,8 +2712,8 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     bar = tqdm(total=max_episodes, initial=tracker.episodes, disable=not progress, unit="episode")
     try:
         while tracker.episodes < max_episodes and not (stop_when_solved and tracker.solved_at):
-            arm_scores, critic_loss, q, seconds = _train_episode(episode, agent, env.num_arms, tracker.episodes + 1,
-                                                                 checkpoint, physics)
+            arm_scores, critic_loss, q, seconds = _train_episode(episode, agent, learner, env.num_arms,
+                                                                 tracker.episodes + 1, checkpoint, physics)
             timings.append(seconds)
             critic_losses.append(critic_loss)
             mean_q.append(q)
@@ -3475,59 +3529,60 @@ def check_actor_loss(fn: Callable) -> None:
 # -- `check_learn`: the DDPG update, and the classic mistakes in it, each by name -----------------
 
 
-def _critic_step(agent: DDPGAgent, batch: Batch, zero: bool = True, clip: bool = True) -> None:
-    if zero:
-        agent.critic_optimizer.zero_grad()
-    agent.critic_loss(batch).backward()
-    if clip:
-        nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
-    agent.critic_optimizer.step()
+# The reference is the agent's own update, `DDPGAgent.learn`; each mistake changes one of its steps.
 
 
-def _actor_step(agent: DDPGAgent, batch: Batch, zero: bool = True, steps_critic: bool = False) -> None:
-    if zero:
-        agent.actor_optimizer.zero_grad()
-    agent.actor_loss(batch).backward()
-    agent.actor_optimizer.step()
-    if steps_critic:
-        agent.critic_optimizer.step()
+def _unzeroed(optimizer: torch.optim.Optimizer) -> None:
+    """`optimizer` no longer zeroes its gradients: backward() then adds to those it holds."""
+    optimizer.zero_grad = lambda set_to_none=True: None
 
 
-def _ddpg_update(agent: DDPGAgent, batch: Batch, *, zero_critic: bool = True, clip: bool = True,
-                 zero_actor: bool = True, actor_steps_critic: bool = False, targets: bool = True) -> None:
-    """The reference: the critic's step, then the actor's on the updated critic, then the targets.
-    Each keyword, set the other way, is one classic mistake (`_LEARN_MISTAKES`)."""
-    _critic_step(agent, batch, zero=zero_critic, clip=clip)
-    _actor_step(agent, batch, zero=zero_actor, steps_critic=actor_steps_critic)
-    if targets:
-        agent.update_targets()
+def _critic_not_zeroed(agent: DDPGAgent, batch: Batch) -> None:
+    _unzeroed(agent.critic_optimizer)
+    agent.learn(batch)
 
 
-_critic_not_zeroed = functools.partial(_ddpg_update, zero_critic=False)
-_actor_not_zeroed = functools.partial(_ddpg_update, zero_actor=False)
-_actor_step_steps_the_critic = functools.partial(_ddpg_update, actor_steps_critic=True)
-_critic_not_clipped = functools.partial(_ddpg_update, clip=False)
-_targets_left_behind = functools.partial(_ddpg_update, targets=False)
+def _actor_not_zeroed(agent: DDPGAgent, batch: Batch) -> None:
+    _unzeroed(agent.actor_optimizer)
+    agent.learn(batch)
+
+
+def _critic_not_clipped(agent: DDPGAgent, batch: Batch) -> None:
+    agent.config = dataclasses.replace(agent.config, grad_clip=None)
+    agent.learn(batch)
 
 
 def _both_losses_in_one_backward(agent: DDPGAgent, batch: Batch) -> None:
-    agent.critic_optimizer.zero_grad(), agent.actor_optimizer.zero_grad()
-    (agent.critic_loss(batch) + agent.actor_loss(batch)).backward()
-    nn.utils.clip_grad_norm_(agent.critics[0].parameters(), agent.config.grad_clip)
-    agent.critic_optimizer.step(), agent.actor_optimizer.step()
+    agent.actor_optimizer.zero_grad()
+    agent.step_critic(agent.critic_loss(batch) + agent.actor_loss(batch))  # the actor's gradient reaches both
+    agent.actor_optimizer.step()
+    agent.update_targets()
+
+
+def _actor_step_steps_the_critic(agent: DDPGAgent, batch: Batch) -> None:
+    agent.learn_critic(batch)
+    agent.actor_optimizer.zero_grad()
+    agent.actor_loss(batch).backward()  # into the critic's gradients too
+    agent.actor_optimizer.step()
+    agent.critic_optimizer.step()
     agent.update_targets()
 
 
 def _targets_first(agent: DDPGAgent, batch: Batch) -> None:
     agent.update_targets()
-    _critic_step(agent, batch)
-    _actor_step(agent, batch)
+    agent.learn_critic(batch)
+    agent.learn_actor(batch)
 
 
 def _actor_first(agent: DDPGAgent, batch: Batch) -> None:
-    _actor_step(agent, batch)
-    _critic_step(agent, batch)
+    agent.learn_actor(batch)
+    agent.learn_critic(batch)
     agent.update_targets()
+
+
+def _targets_left_behind(agent: DDPGAgent, batch: Batch) -> None:
+    agent.learn_critic(batch)
+    agent.learn_actor(batch)
 
 
 #: Each mistaken update, and what `check_learn` says when a learner's update leaves the same weights.
@@ -3549,9 +3604,9 @@ _LEARN_MISTAKES = [
     (_targets_left_behind, "the targets did not move: without the soft update they keep their first weights, and"
                            " the TD target with them"),
 ]
-#: The library's DDPG update outside the agent, and its training loops: an update exercise refuses them
-_LIBRARY_UPDATE = (_finish, _ddpg_update, _critic_step, _actor_step, _both_losses_in_one_backward, _targets_first,
-                   _actor_first, train, _train_episode)
+#: The library's learning outside the agent (the mistakes, the overlapped loop's head start) and its
+#: training loops: an update exercise refuses them
+_LIBRARY_UPDATE = (*(mistake for mistake, _ in _LEARN_MISTAKES), HeadStart, train, _train_episode)
 
 
 def _agent_methods_but(*allowed) -> frozenset:
@@ -3613,7 +3668,7 @@ def _check_update(name: str, update: Callable, answer: Callable, library: tuple,
         if not all(isinstance(losses[k], (int, float)) and math.isfinite(losses[k]) for k in ("critic_loss",
                                                                                             "actor_loss")):
             return "the losses must be finite Python numbers, not tensors"
-        got, want = _weights(copied), after(_ddpg_update)
+        got, want = _weights(copied), after(DDPGAgent.learn)
         if _same_weights(got, want):
             return None
         if _same_weights(got, _weights(agent)):
@@ -3703,8 +3758,9 @@ def check_capstone(env: ReacherEnv, agent: DDPGAgent, run_episode: Callable, td_
     episodes = _check_positive_int(episodes, "episodes", 6)
     scores: list[float] = []
     refused = (ReplayBuffer, OUNoise.sample, CourseOUNoise.sample, GaussianNoise.sample, *_TD_TARGETS,
-               soft_update, hard_update, _polyak, *_LIBRARY_UPDATE, DDPGAgent.learn, DDPGAgent.learn_ahead,
-               DDPGAgent.critic_loss, DDPGAgent.actor_loss, DDPGAgent.update_targets, rollout, evaluate)
+               soft_update, hard_update, _polyak, *_LIBRARY_UPDATE, DDPGAgent.learn, DDPGAgent.learn_critic,
+               DDPGAgent.critic_loss, DDPGAgent.step_critic, DDPGAgent.learn_actor, DDPGAgent.actor_loss,
+               DDPGAgent.update_targets, rollout, evaluate)
 
     def yours() -> str | None:
         if _library_own(type(agent.buffer)) is not None:
@@ -4323,12 +4379,13 @@ def _episode_seconds(env: ReacherEnv, agent: DDPGAgent, overlap: bool) -> float:
     fills the buffer with an episode's transitions (the agent's warm-up must last it) and starts the
     worker, whose first episode is slower than those after it."""
     with EnvWorker(env) if overlap else contextlib.nullcontext() as worker, _torch_threads(learner_threads(overlap)):
-        episode = _training_rollout(env, worker, agent)
+        head_start = HeadStart.for_agent(agent) if overlap else None
+        learner, episode = head_start or agent, _training_rollout(env, worker, head_start)
         for _ in range(2):
             start = time.perf_counter()
-            agent.reset()
+            learner.reset()
             for step in episode(agent.act):
-                agent.step(*step)
+                learner.step(*step)
         return time.perf_counter() - start
 
 
