@@ -2691,9 +2691,8 @@ def train(env: ReacherEnv, agent: DDPGAgent, max_episodes: int = MAX_EPISODES, *
     threads = torch.get_num_threads()  # restored at the end
     torch.set_num_threads(torch_threads or learner_threads(overlap))
     physics = worker or env  # whichever steps the arms keeps the time spent in env.step
-    head_start = HeadStart.for_agent(agent) if overlap else None
-    learner = head_start or agent  # what stores each step and learns
-    episode = _training_rollout(env, worker, head_start)
+    head_start = HeadStart.for_agent(agent) if overlap else None  # learns while the worker steps the arms
+    episode, learner = _training_rollout(env, worker, head_start), head_start or agent  # learner: stores, learns
     start, physics_start, steps_start = time.perf_counter(), physics.step_seconds, agent.steps
 
     def history(interrupted: bool = False) -> TrainingHistory:

@@ -118,8 +118,8 @@ def test_a_checker_refuses_the_library_s_own_answer_in_one_line(checker, own, wr
     agent = rl.DDPGAgent(33, 4, 1, rl.DDPGConfig(buffer_size=100), seed=0)
     with pytest.raises(rl.CheckFailed, match="check_learn: that is `reacher_lib`'s own DDPGAgent.learn; write the"):
         rl.check_learn(agent.learn)  # bound to an agent, still the library's
-    with pytest.raises(rl.CheckFailed, match="check_learn: that is `reacher_lib`'s own _ddpg_update; write the"):
-        rl.check_learn(functools.partial(rl._ddpg_update))  # inside a partial, still the library's
+    with pytest.raises(rl.CheckFailed, match="check_learn: that is `reacher_lib`'s own _actor_first; write the"):
+        rl.check_learn(functools.partial(rl._actor_first))  # inside a partial, still the library's
 
 
 class BuiltOnTheLibrary(rl.ReplayBuffer):
@@ -139,7 +139,7 @@ class WrapsTheLibrary(ReferenceBuffer):
 
 
 # Names taken before the check: a refusal by module attribute would miss them, the watched calls do not.
-_polyak, _pairs, _n_step_target, _finish = rl._polyak, rl._TensorPairs, rl._n_step_target, rl._finish
+_polyak, _pairs, _n_step_target, HeadStart = rl._polyak, rl._TensorPairs, rl._n_step_target, rl.HeadStart
 captured_critic_loss, captured_actor_loss = rl.DDPGAgent.critic_loss, rl.DDPGAgent.actor_loss
 
 
@@ -168,9 +168,22 @@ def plain_update_with_the_library_s_soft_update(actor, critic, actor_target, cri
     (rl.check_actor_loss, lambda agent, batch: captured_actor_loss(agent, batch), "DDPGAgent.actor_loss",
      "write the loss yourself"),
     (rl.check_learn, lambda agent, batch: agent.learn(batch), "DDPGAgent.learn", "write the update yourself"),
-    (rl.check_learn, lambda agent, batch: _finish(agent._update(batch)), "_finish", "write the update yourself"),
-    (rl.check_learn, lambda agent, batch: rl._ddpg_update(agent, batch) or {"critic_loss": 0.0, "actor_loss": 0.0},
-     "_ddpg_update", "write the update yourself"),
+    # the agent's named steps, each refused as `learn` is
+    (rl.check_learn, lambda agent, batch: {"critic_loss": agent.learn_critic(batch)[0],
+                                           "actor_loss": agent.learn_actor(batch), "targets": agent.update_targets()},
+     "DDPGAgent.learn_critic", "write the update yourself"),
+    (rl.check_learn, lambda agent, batch: {"critic_loss": agent.step_critic(agent.critic_loss(batch)),
+                                           "actor_loss": agent.learn_actor(batch)},
+     "DDPGAgent.step_critic", "write the update yourself"),
+    (rl.check_learn, lambda agent, batch: {"actor_loss": agent.learn_actor(batch)}, "DDPGAgent.learn_actor",
+     "write the update yourself"),
+    # the library's updates outside the agent: a classic mistake's, and the overlapped loop's head start
+    (rl.check_learn, lambda agent, batch: rl._targets_left_behind(agent, batch) or {"critic_loss": 0.0,
+                                                                                     "actor_loss": 0.0},
+     "_targets_left_behind", "write the update yourself"),
+    (rl.check_learn, lambda agent, batch: HeadStart(agent)._finish(rl._Ahead(0, batch=batch,
+                                                                             loss=agent.critic_loss(batch))),
+     "HeadStart.__init__", "write the update yourself"),
     (rl.check_ddpg_update, plain_update_with_the_library_s_soft_update, "soft_update", "write the update yourself"),
     (rl.check_replay_buffer, WrapsTheLibrary, "ReplayBuffer.__init__", "write the ring buffer yourself"),
     (rl.check_ou_step, lambda x, mu, theta, sigma, rng: rl.OUNoise.sample(

@@ -48,7 +48,7 @@ def test_no_code_reaches_into_another_objects_private_attributes():
         own = {"self", "cls", getattr(node, "name", None)}
         for n in ast.walk(node):
             if isinstance(n, ast.Attribute) and n.attr.startswith("_") and not n.attr.startswith("__") \
-                    and n.attr != "_fields":  # a NamedTuple's public field list
+                    and n.attr not in ("_fields", "_replace"):  # a NamedTuple's public API
                 if not (isinstance(n.value, ast.Name) and n.value.id in own | LIBRARIES):
                     reaching.append((n.lineno, ast.unparse(n)))
     assert reaching == []

@@ -138,15 +138,15 @@ def test_train_is_reproducible_from_the_seeds():
 
 
 def test_both_loops_make_the_same_run_from_the_same_seeds(monkeypatch):
-    ahead = []  # the critics' parts each update did before its own step (0: its minibatch waited for it)
-    started = rl.DDPGAgent._started
+    ahead = []  # the critic's parts each update did before its own step (0: its minibatch waited for it)
+    begun = rl.HeadStart._begun
 
     def counting(self, pending, step):
-        if pending is not None and pending.step == step and (pending.update is not None or pending.index is not None):
-            ahead.append(pending.parts)
-        return started(self, pending, step)
+        if pending is not None and pending.step == step and (pending.batch is not None or pending.index is not None):
+            ahead.append(0 if pending.batch is None else 1 + pending.stepped)
+        return begun(self, pending, step)
 
-    monkeypatch.setattr(rl.DDPGAgent, "_started", counting)
+    monkeypatch.setattr(rl.HeadStart, "_begun", counting)
 
     def run(overlap, **config):
         env, agent = quick_setup(seed=4, **config)
@@ -176,31 +176,81 @@ def test_both_loops_make_the_same_run_from_the_same_seeds(monkeypatch):
     assert not np.array_equal(run(True)[0], run(True, lr_actor=1e-2)[0])  # scores that tell runs apart
 
 
-def test_an_update_started_ahead_is_never_left_across_an_episodes_end():
-    def steps_until_the_critics_step_ahead(steps_left):
-        """Make the overlapped loop's calls in one process; return the agent and the step (1-49) at
-        which a step that learns nothing stepped the critics of the coming update, or None."""
+def _made_here(recorded: dict) -> str | None:
+    """Why this machine may not repeat a run that `recorded` (its summary's machine) made, or None."""
+    here = rl.machine()
+    if os.environ.get("OPENBLAS_CORETYPE"):
+        return f"OPENBLAS_CORETYPE={os.environ['OPENBLAS_CORETYPE']} picks other kernels than the run's"
+    if not here["cpu"].startswith(recorded["cpu"]) or any(here[k] != v for k, v in recorded.items() if k != "cpu"):
+        return f"the run was made on {recorded}, this is {here}: other kernels, other last digits"
+    return None
+
+
+@pytest.mark.parametrize("run", ["seed0", "overlapped_seed0"])
+def test_a_committed_run_comes_out_again_to_the_last_digit(run, tmp_path):
+    """The first two episodes of a recorded default run, made again by `train` from its summary:
+    every column of scores.csv but the times is the one committed, in both loops."""
+    folder = os.path.join(ROOT, "notebooks", "default_runs", run)
+    with open(os.path.join(folder, "summary.json")) as f:
+        summary = json.load(f)
+    if (why := _made_here(summary["machine"])) is not None:
+        pytest.skip(why)
+    with rl.ReacherEnv(summary["num_arms"], seed=summary["seed"]) as env:
+        agent = rl.DDPGAgent.for_env(env, rl.DDPGConfig(**summary["config"]), seed=summary["seed"])
+        history = rl.train(env, agent, 2, progress=False, overlap=summary["overlap"],
+                           torch_threads=summary["torch_threads"])
+    history.write_csv(tmp_path / "scores.csv")
+
+    def without_times(path, rows):
+        with open(path) as f:
+            lines = [line.strip().split(",") for line in f][:rows + 1]
+        keep = [i for i, name in enumerate(lines[0]) if not name.endswith("_seconds")]
+        return [[line[i] for i in keep] for line in lines]
+
+    assert without_times(tmp_path / "scores.csv", 2) == without_times(os.path.join(folder, "scores.csv"), 2)
+    assert history.updates > 0  # the second episode learned
+
+
+def test_an_update_begun_ahead_is_never_left_across_an_episodes_end():
+    def steps_until_the_critic_steps_ahead(steps_left):
+        """Make the overlapped loop's calls in one process; return the head start and the step (1-49)
+        at which a step that learns nothing stepped the critic of the coming update, or None."""
         env, agent = quick_setup(seed=5, learn_every=4, learn_slowdown=None)  # 50 steps an episode
+        head_start = rl.HeadStart.for_agent(agent)
         obs, _ = env.reset()
-        agent.reset()
+        head_start.reset()
         for step in range(1, 50):
             updates = agent.updates
-            agent.learn_ahead(steps_left(step))
+            head_start.learn_ahead(steps_left(step))
             if agent.updates > updates and step % 4:
-                return agent, step
+                return head_start, step
             actions = agent.act(obs)
             next_obs, rewards, terminated, truncated, _ = env.step(actions)
-            agent.step(obs, actions, rewards, next_obs, terminated)
+            head_start.step(obs, actions, rewards, next_obs, terminated)
             obs = next_obs
-        return agent, None
+        return head_start, None
 
-    agent, step = steps_until_the_critics_step_ahead(lambda step: 3)  # told, wrongly, that 3 steps are left
+    head_start, step = steps_until_the_critic_steps_ahead(lambda step: 3)  # told, wrongly, that 3 steps are left
     assert step is not None
     with pytest.raises(RuntimeError, match="learn_ahead"):  # never an update half done in the next episode
-        agent.reset()
-    agent, step = steps_until_the_critics_step_ahead(lambda step: 0)  # each step the last: nothing starts early
+        head_start.reset()
+    head_start, step = steps_until_the_critic_steps_ahead(lambda step: 0)  # each step the last: nothing starts early
     assert step is None
-    agent.reset()
+    head_start.reset()
+
+
+def test_the_head_start_serves_only_an_agent_whose_step_and_buffer_are_the_library_s():
+    env, agent = quick_setup()
+    assert rl.HeadStart.for_agent(agent).agent is agent
+    agent.buffer = type("OwnBuffer", (), {})()  # a learner's own: the agent's step does all the learning
+    assert rl.HeadStart.for_agent(agent) is None
+
+    class Stepping(rl.DDPGAgent):
+        def step(self, *transition):
+            return super().step(*transition)
+
+    assert rl.HeadStart.for_agent(Stepping.for_env(env, agent.config)) is None
+    assert rl.HeadStart.for_agent(object()) is None
 
 
 def _children() -> set[int]:
@@ -224,20 +274,20 @@ def _children() -> set[int]:
 def test_the_worker_ends_with_the_run_on_ctrl_c_and_on_errors(tmp_path, monkeypatch):
     before = _children()
     env, agent = quick_setup()
-    real_step, calls = agent.step, []
+    real_store, calls = agent.store, []  # both loops store through it
 
-    def step(*transition):
+    def store(*transition):
         calls.append(1)
         assert len(_children() - before) == 1  # the worker steps the arms meanwhile
         if len(calls) == 70:  # in the second episode
             raise KeyboardInterrupt
-        return real_step(*transition)
+        return real_store(*transition)
 
-    monkeypatch.setattr(agent, "step", step)
+    monkeypatch.setattr(agent, "store", store)
     history = rl.train(env, agent, max_episodes=10, window=100, checkpoint=tmp_path / "run.pt", progress=False)
     assert history.interrupted and len(history.episode_scores) == 1 and agent.episodes == 1
     assert _children() == before
-    monkeypatch.setattr(agent, "step", lambda *transition: 1 / 0)
+    monkeypatch.setattr(agent, "store", lambda *transition: 1 / 0)
     with pytest.raises(ZeroDivisionError):
         rl.train(env, agent, max_episodes=2, progress=False)
     assert _children() == before
