@@ -1750,8 +1750,7 @@ class DDPGAgent:
     OBSERVATION_SCALE) divides the networks' inputs; `critics` holds one critic, or two (TD3).
     """
 
-    #: The agent's random generators, each seeded from the agent's seed in this order (so that
-    #: adding a generator at the end leaves the others' draws as they were).
+    #: The agent's generators, seeded from its seed in this order (one added at the end leaves the others' draws).
     GENERATORS = ("actor", "critic", "buffer", "noise", "warmup", "second_critic", "target_smoothing")
 
     def __init__(self, obs_size: int, action_size: int, num_arms: int, config: DDPGConfig | None = None,
@@ -1811,10 +1810,12 @@ class DDPGAgent:
             raise ValueError(f"exploring needs one row per arm, ({self.num_arms}, {self.obs_size}); got {obs.shape}")
         if explore and self.steps < self.config.warmup_steps:
             return self._warmup_rng.uniform(-1.0, 1.0, (self.num_arms, self.action_size)).astype(np.float32)
-        self.actor_local.eval()  # batch norm, if any, uses its running statistics when acting
+        if self.config.batch_norm:
+            self.actor_local.eval()  # batch norm uses its running statistics when acting
         with torch.no_grad():
             actions = self.actor_local(torch.from_numpy(obs)).numpy()
-        self.actor_local.train()
+        if self.config.batch_norm:
+            self.actor_local.train()
         if explore:
             actions = actions + self.noise.sample()
         return np.clip(actions, -1.0, 1.0).astype(np.float32)
@@ -1884,8 +1885,7 @@ class DDPGAgent:
         return sum(losses[1:], losses[0])
 
     def mean_q(self, batch: Batch) -> float:
-        """The first critic's mean Q(s, a) of the batch: what it believes the transitions are worth
-        (CleanRL logs it as qf1_values). Taken from `critic_loss` when it has just seen the batch."""
+        """The first critic's mean Q(s, a) of the batch (CleanRL's qf1_values), from `critic_loss` if it just saw it."""
         if self._batch_q is not None and self._batch_q[0] is batch:
             return self._batch_q[1].mean().item()
         with torch.no_grad():  # a critic_loss of one's own
@@ -1943,7 +1943,7 @@ class DDPGAgent:
 
     @classmethod
     def for_env(cls, env: ReacherEnv, config: DDPGConfig | None = None, seed: int | None = None) -> "DDPGAgent":
-        """An agent sized for `env`, its inputs scaled by `env.observation_scale` (unless `config.input_scaling` is False)."""
+        """An agent sized for `env`; its inputs scaled by `env.observation_scale` if `config.input_scaling`."""
         config = DDPGConfig() if config is None else config
         return cls(env.observation_size, env.action_size, env.num_arms, config, seed=seed,
                    obs_scale=env.observation_scale if config.input_scaling else None)
@@ -2482,7 +2482,7 @@ class HeadStart:
         self.learn_seconds = 0.0  # the time spent learning, ahead or not
         self.ahead: _Ahead | None = None
         # the critic's parts early only where the agent's update is the library's
-        self.in_parts = all(getattr(type(agent), name) is getattr(DDPGAgent, name) for name in ("learn", "learn_critic"))
+        self.in_parts = type(agent).learn is DDPGAgent.learn and type(agent).learn_critic is DDPGAgent.learn_critic
 
     @classmethod
     def for_agent(cls, agent) -> "HeadStart | None":

@@ -60,6 +60,22 @@ def test_no_function_or_method_is_longer_than_a_screen_of_80_lines():
     assert long == []
 
 
+def test_the_agent_is_ddpg_in_named_steps_and_the_head_start_lives_with_the_overlapped_loop():
+    """DDPGAgent, read after notebook 05: at most 220 lines, no generator pausing an update, and
+    `learn` is its three named steps; the overlapped loop's head start is a class of its own in the
+    training section, which the agent never mentions."""
+    classes = {n.name: n for n in TREE.body if isinstance(n, ast.ClassDef)}
+    agent = classes["DDPGAgent"]
+    assert agent.end_lineno - agent.lineno + 1 <= 220
+    assert not any(isinstance(n, (ast.Yield, ast.YieldFrom)) for n in ast.walk(agent))
+    learn = next(n for n in agent.body if isinstance(n, ast.FunctionDef) and n.name == "learn")
+    called = [n.func.attr for n in ast.walk(learn) if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)]
+    assert called == ["learn_critic", "learn_actor", "update_targets"]
+    training = max(number for line, number in section_starts() if "Training" in SOURCE.splitlines()[line - 1])
+    assert section_of(classes["HeadStart"].lineno) == training
+    assert "HeadStart" not in ast.get_source_segment(SOURCE, agent) and "ahead" not in ast.get_source_segment(SOURCE, agent)
+
+
 def test_the_exercises_checkers_share_one_section_after_training():
     checkers = {n.name: section_of(n.lineno) for n in TREE.body if isinstance(n, ast.FunctionDef)
                 and (n.name.startswith("check_") or n.name in ("_exercise", "_loss_exercise_agent"))}
