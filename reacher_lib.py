@@ -2823,13 +2823,37 @@ def _unwrapped(answer):
     return getattr(answer, "__func__", answer)
 
 
+def _fingerprint(code) -> tuple:
+    """What a code object computes, whatever file and line holds it: a copy of this module under
+    another name has the same fingerprints (Python's own == of code objects compares lines too)."""
+    return code.co_qualname, code.co_code, code.co_names, code.co_varnames
+
+
+@functools.cache
+def _library_prints() -> dict:
+    """This module's functions and methods, by fingerprint."""
+    found = {}
+    for thing in [v for v in globals().values() if getattr(v, "__module__", None) == __name__]:
+        for member in vars(thing).values() if isinstance(thing, type) else (thing,):
+            if hasattr(_unwrapped(member), "__code__"):
+                found[_fingerprint(_unwrapped(member).__code__)] = _unwrapped(member)
+    return found
+
+
 def _library_own(answer):
-    """This module's own function, class or method that `answer` is (bound or not, or inside a
-    functools.partial) or, for a class, builds on; None for the learner's own."""
+    """This module's own function, class or method that `answer` is (bound or not, inside a
+    functools.partial, or copied from this file under another name) or, for a class, builds on;
+    None for the learner's own."""
     answer = _unwrapped(answer)
     for candidate in answer.__mro__[:-1] if isinstance(answer, type) else (answer,):
-        if __name__ != "__main__" and getattr(candidate, "__module__", None) == __name__:
+        if __name__ == "__main__":
+            break
+        if getattr(candidate, "__module__", None) == __name__:
             return candidate
+        for member in vars(candidate).values() if isinstance(candidate, type) else (candidate,):
+            code = getattr(_unwrapped(member), "__code__", None)
+            if code is not None and _fingerprint(code) in _library_prints():
+                return _library_prints()[_fingerprint(code)]
     return None
 
 
@@ -2859,20 +2883,22 @@ class _Refusing:
     """While a check runs inside `with _Refusing(codes):`, a call of any of `codes` (the library's
     implementations of the exercise) made by the learner's code raises _LibraryCalled, however the
     learner reached it: a module attribute, a name imported or captured earlier, a private helper,
-    a method of the library's agent. A call is the learner's if a frame outside this module lies
+    a method of the library's agent, a copy of this file under another name. A call is the learner's if a frame outside this module lies
     between it and the `with`; the checker's own calls of its references pass. Python's trace hook
     (`sys.settrace`) sees every Python call; it is put back as it was afterwards."""
 
     def __init__(self, codes: frozenset, counted: frozenset = frozenset()) -> None:
         self.codes, self.counted, self.calls = codes, counted, 0  # calls: of the `counted` codes
+        self.names, self.prints = {c.co_qualname for c in codes}, {_fingerprint(c) for c in codes}  # copies too
         self.refused: str | None = None  # the first refused call, kept should the learner's code catch it
 
     def __enter__(self) -> "_Refusing":
         self.checker, self.previous = sys._getframe(1), sys.gettrace()
-        watched, seen = self.codes | self.counted, self._seen
+        watched, seen, names, prints = self.codes | self.counted, self._seen, self.names, self.prints
 
         def watch(frame, event, arg):  # on every Python call while the check runs: kept short
-            if frame.f_code in watched:
+            code = frame.f_code
+            if code in watched or code.co_qualname in names and _fingerprint(code) in prints:
                 seen(frame)
 
         self.watch = watch if watched else None
@@ -2926,9 +2952,9 @@ def _exercise(name: str, checks: list[tuple[str, Callable[[], str | None]]], ans
     """
     own, given = _library_own(answer), _unwrapped(answer)
     if own is not None:
-        raise CheckFailed(f"{name}: that is `reacher_lib`'s own {own.__qualname__}; {write}" if own is given else
-                          f"{name}: {getattr(given, '__qualname__', type(given).__name__)} builds on `reacher_lib`'s"
-                          f" own {own.__qualname__}; {write}")
+        what = ("that is" if own is given else "that is a copy of" if not isinstance(given, type) else
+                f"{given.__qualname__} builds on")
+        raise CheckFailed(f"{name}: {what} `reacher_lib`'s own {own.__qualname__}; {write}")
     refused = _code_objects(*library)
     for what, check in checks:
         watch, error = _Refusing(refused), None

@@ -1,6 +1,9 @@
 """The exercise checkers: a right answer passes, and each typical wrong answer fails with its reason."""
 
 import functools
+import importlib.util
+import pathlib
+import re
 import sys
 import threading
 
@@ -197,6 +200,30 @@ def test_a_checker_refuses_an_answer_that_calls_the_library_s_own_however_reache
     assert sys.gettrace() is None  # the watch is put back as it was
     with pytest.raises(rl.CheckFailed, match="BuiltOnTheLibrary builds on `reacher_lib`'s own ReplayBuffer; write"):
         rl.check_replay_buffer(BuiltOnTheLibrary)
+
+
+def test_a_checker_refuses_the_library_copied_under_another_name(tmp_path, monkeypatch):
+    copy = tmp_path / "mylib.py"
+    copy.write_text("\n" + pathlib.Path(rl.__file__).read_text())  # every line one further down
+    spec = importlib.util.spec_from_file_location("mylib", copy)
+    mylib = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "mylib", mylib)
+    spec.loader.exec_module(mylib)
+    for checker, answer, said in [
+        (rl.check_soft_update, mylib.soft_update, "that is a copy of `reacher_lib`'s own soft_update"),
+        (rl.check_replay_buffer, mylib.ReplayBuffer, "ReplayBuffer builds on `reacher_lib`'s own ReplayBuffer."),
+        (rl.check_soft_update, lambda local, target, tau: mylib.soft_update(local, target, tau),
+         "your answer calls `reacher_lib`'s own soft_update"),
+        (rl.check_td_target, lambda r, q, d, g: mylib._n_step_target(r, d, q, g),
+         "your answer calls `reacher_lib`'s own _n_step_target"),
+        (rl.check_critic_loss, lambda agent, batch: mylib.DDPGAgent.critic_loss(agent, batch),
+         "your answer calls `reacher_lib`'s own DDPGAgent.critic_loss"),
+        (rl.check_learn, lambda agent, batch: {"critic_loss": mylib.DDPGAgent.learn_critic(agent, batch)[0],
+                                               "actor_loss": 0.0},
+         "your answer calls `reacher_lib`'s own DDPGAgent.learn_critic"),
+    ]:
+        with pytest.raises(rl.CheckFailed, match=re.escape(said)):
+            checker(answer)
 
 
 def test_a_checker_refuses_an_answer_that_switches_off_its_watch():
