@@ -2845,15 +2845,15 @@ def _library_own(answer):
     functools.partial, or copied from this file under another name) or, for a class, builds on;
     None for the learner's own."""
     answer = _unwrapped(answer)
+    if __name__ == "__main__":
+        return None
     for candidate in answer.__mro__[:-1] if isinstance(answer, type) else (answer,):
-        if __name__ == "__main__":
-            break
         if getattr(candidate, "__module__", None) == __name__:
             return candidate
         for member in vars(candidate).values() if isinstance(candidate, type) else (candidate,):
             code = getattr(_unwrapped(member), "__code__", None)
-            if code is not None and _fingerprint(code) in _library_prints():
-                return _library_prints()[_fingerprint(code)]
+            if code is not None and (copied := _library_prints().get(_fingerprint(code))) is not None:
+                return copied
     return None
 
 
