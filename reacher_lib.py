@@ -1867,22 +1867,29 @@ class DDPGAgent:
         return loss.item(), mean_q
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
-        """Sum over the critics of the mean of (Q(s, a) - y)^2, y = r + discount * (1 - terminated) *
-        min over critics of Q'(s', mu'(s')) from the target networks, without gradient (`td_target`)."""
-        c = self.config
-        with torch.no_grad():
-            next_actions = self.actor_target(batch.next_obs)
-            if c.target_noise > 0:  # TD3: smooth the target over nearby actions
-                noise = torch.randn(next_actions.shape, generator=self._smoothing_rng) * c.target_noise
-                next_actions = (next_actions + noise.clamp(-c.target_noise_clip, c.target_noise_clip)).clamp(-1, 1)
-            # TD3: with two critics, the smaller estimate counters the critic's optimism
-            next_q = functools.reduce(torch.minimum, [target(batch.next_obs, next_actions).squeeze(1)
-                                                      for target in self.critic_targets])
-            target = td_target(batch.rewards, next_q, batch.terminated, batch.discounts)
+        """Sum over the critics of the mean of (Q(s, a) - y)^2, y the batch's `target_values`."""
+        target = self.target_values(batch)
         q = [critic(batch.obs, batch.actions).squeeze(1) for critic in self.critics]
         self._batch_q = batch, q[0].detach()
         losses = [F.mse_loss(x, target) for x in q]
         return sum(losses[1:], losses[0])
+
+    def target_values(self, batch: Batch, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """The TD target y (B,), without gradient: r + discount * (1 - terminated) * the smaller of the
+        target critics' Q'(s', a'), a' = mu'(s') plus `noise` (standard normal; drawn here when None and
+        target_noise > 0) times target_noise, clipped to +-target_noise_clip, a' clipped to [-1, 1]."""
+        c = self.config
+        with torch.no_grad():
+            next_actions = self.actor_target(batch.next_obs)
+            if noise is None and c.target_noise > 0:  # TD3: smooth the target over nearby actions
+                noise = torch.randn(next_actions.shape, generator=self._smoothing_rng)
+            if noise is not None:
+                smoothing = (noise * c.target_noise).clamp(-c.target_noise_clip, c.target_noise_clip)
+                next_actions = (next_actions + smoothing).clamp(-1, 1)
+            # TD3: with two critics, the smaller estimate counters the critic's optimism
+            next_q = functools.reduce(torch.minimum, [target(batch.next_obs, next_actions).squeeze(1)
+                                                      for target in self.critic_targets])
+            return td_target(batch.rewards, next_q, batch.terminated, batch.discounts)
 
     def mean_q(self, batch: Batch) -> float:
         """The first critic's mean Q(s, a) of the batch (CleanRL's qf1_values), from `critic_loss` if it just saw it."""
@@ -1953,14 +1960,7 @@ class DDPGAgent:
         """A new agent with the sizes and config stored in the checkpoint at `path`, loaded from it;
         its generators start from `seed`, or else from the seed the checkpoint records (its
         replay buffer starts empty: checkpoints do not hold it)."""
-        state = _load_checkpoint(path)
-        with _naming(path):
-            _check_agent_state(state)
-            seed = state.get("seed") if seed is None else seed  # None: a checkpoint that holds no seed
-            # A checkpoint whose config has no action_l2 was trained without the penalty.
-            agent = cls(*state["sizes"], DDPGConfig(**{"action_l2": 0.0, **state["config"]}), seed=seed)
-            agent.load_state_dict(state)
-        return agent
+        return _agent_from_checkpoint(cls, path, seed)
 
 
 # -- the agent's checkpoints: its file format is written and read here alone ----------------------
@@ -1975,6 +1975,17 @@ def _naming(path: str | os.PathLike) -> Iterator[None]:
         yield
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
+
+
+def _agent_from_checkpoint(cls: type, path: str | os.PathLike, seed: int | None) -> "DDPGAgent":
+    state = _load_checkpoint(path)
+    with _naming(path):
+        _check_agent_state(state)
+        seed = state.get("seed") if seed is None else seed  # None: a checkpoint that holds no seed
+        # A checkpoint whose config has no action_l2 was trained without the penalty.
+        agent = cls(*state["sizes"], DDPGConfig(**{"action_l2": 0.0, **state["config"]}), seed=seed)
+        agent.load_state_dict(state)
+    return agent
 
 
 def _agent_state(agent: "DDPGAgent", optimizers: bool) -> dict:
@@ -3352,19 +3363,21 @@ def check_critic_forward(fn: Callable) -> None:
               (Critic,), "write the forward pass yourself")
 
 
-def _loss_exercise_agent(action_l2: float = 0.0) -> tuple[DDPGAgent, Batch]:
+def _loss_exercise_agent(action_l2: float = 0.0, **td3) -> tuple[DDPGAgent, Batch]:
     """A small agent whose target networks differ from its networks, and a batch of 64 transitions
-    with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers."""
+    with some terminal ones and discounts of both gamma^3 and gamma, for the loss checkers; `td3`:
+    DDPGConfig's TD3 fields."""
     config = DDPGConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), batch_size=64, buffer_size=64, warmup_steps=0,
-                        action_l2=action_l2)
+                        action_l2=action_l2, **td3)
     agent = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=0,
                       obs_scale=OBSERVATION_SCALE)
     other = DDPGAgent(ReacherEnv.observation_size, ReacherEnv.action_size, 4, config, seed=1,
                       obs_scale=OBSERVATION_SCALE)
     hard_update(other.actor_local, agent.actor_target)  # targets that visibly differ from the networks
-    hard_update(other.critics[0], agent.critic_targets[0])
+    for critic, target in zip(other.critics, agent.critic_targets):
+        hard_update(critic, target)
     with torch.no_grad():  # and outputs of a trained network's size: a new one's last layer keeps them near 0
-        for network in (agent.actor_local, agent.actor_target, agent.critics[0], agent.critic_targets[0]):
+        for network in (agent.actor_local, agent.actor_target, *agent.critics, *agent.critic_targets):
             network.out.weight.mul_(200.0)
             network.out.bias.mul_(200.0)
     rng = np.random.default_rng(0)
@@ -3845,6 +3858,76 @@ def check_capstone(env: ReacherEnv, agent: DDPGAgent, run_episode: Callable, td_
                                  ("no terminal transitions", never_terminal), ("it learned", learned)], run_episode,
               write="write your own")
     return scores
+
+
+def check_td3_target(fn: Callable) -> None:
+    """Check a learner's `fn(agent, batch, noise) -> y`, TD3's target, on a real batch.
+
+    y = r + discount * (1 - terminated) * min(Q'1(s', a'), Q'2(s', a')), both from
+    `agent.critic_targets`, a' = clip(mu'(s') + clip(noise * target_noise, +-target_noise_clip), -1, 1)
+    with mu' `agent.actor_target` and `noise` the checker's standard normal draw; every tensor (B,),
+    without gradient. The checker's agent makes each classic mistake change y: its targets differ
+    from its networks, its two critics disagree, its target actor acts at its bounds and its noise
+    often reaches the clip. The reference is `DDPGAgent.target_values`. Raises AssertionError
+    saying what is wrong.
+    """
+    agent, batch = _loss_exercise_agent(twin_critics=True, target_noise=0.3, target_noise_clip=0.4)
+    with torch.no_grad():  # a target actor near its bounds, where the noise pushes a' past them
+        agent.actor_target.out.weight.mul_(5.0)
+    noise = torch.randn((len(batch.rewards), agent.action_size), generator=_generator(0))
+    c, obs, rewards, terminated, discounts = agent.config, batch.next_obs, batch.rewards, batch.terminated, batch.discounts
+
+    def y_with(critics=agent.critic_targets, actor=agent.actor_target, pick=torch.minimum, scale=c.target_noise,
+               clip=c.target_noise_clip, bounds=1.0, discount=discounts, done=terminated) -> torch.Tensor:
+        with torch.no_grad():
+            a = (actor(obs) + (noise * scale).clamp(-clip, clip)).clamp(-bounds, bounds)
+            return rewards + discount * (1 - done) * functools.reduce(pick, [q(obs, a).squeeze(1) for q in critics])
+
+    one = "one target critic's value for both: take the smaller of the two at each transition"
+    mistakes = [
+        (y_with(pick=torch.maximum), "the larger of the two target critics: TD3 takes the smaller, so that one"
+                                     " critic's optimism does not become the other's target"),
+        (y_with(critics=agent.critics), "the values came from the critics being trained (agent.critics): y is the"
+                                        " target critics' estimate (agent.critic_targets), which changes slowly"),
+        (y_with(actor=agent.actor_local), "the next action came from the actor being trained: a' starts from"
+                                          " agent.actor_target's action"),
+        (y_with(scale=0.0), "no smoothing in a': add the noise, scaled and clipped, to the target actor's action"),
+        (y_with(scale=1.0), "the noise is a standard normal draw: scale it by agent.config.target_noise"),
+        (y_with(clip=math.inf), "the noise was not clipped: clip it to plus or minus agent.config.target_noise_clip,"
+                                " so that a' stays near the target actor's action"),
+        (y_with(bounds=math.inf), "a' was left outside [-1, 1]: clip the noisy action to the range an action has"),
+        (y_with(critics=agent.critic_targets[:1]), one), (y_with(critics=agent.critic_targets[1:]), one),
+        (y_with(done=torch.zeros_like(terminated)), "a terminal transition bootstrapped: its y is its reward alone"),
+        (y_with(discount=c.gamma), "use each transition's own discount, batch.discounts, not gamma"),
+    ]
+    want = agent.target_values(batch, noise)
+    networks = [*agent.critics, *agent.critic_targets, agent.actor_local, agent.actor_target]
+
+    def target() -> str | None:
+        before, given = _snapshot(networks), noise.clone()
+        y = fn(agent, batch, given)
+        if not isinstance(y, torch.Tensor) or y.shape != want.shape:
+            return (f"return y as a tensor of shape (B,) = {tuple(want.shape)}, got "
+                    + (f"shape {tuple(y.shape)}: squeeze the critics' (B, 1)" if isinstance(y, torch.Tensor)
+                       else type(y).__name__))
+        if not torch.equal(given, noise):
+            return "your answer changed `noise` in place: compute with it, and leave it as it came"
+        if _parameters_changed(networks, before):
+            return "computing y changed the networks' weights: y is read from them, not learned"
+        if y.requires_grad:
+            return "y carries a gradient: compute it under torch.no_grad(), it is a fixed label for the critics"
+        if not torch.allclose(y, fn(agent, batch, noise.clone())):
+            return "y changed between two calls with the same noise: use the `noise` given, not a draw of your own"
+        if torch.allclose(y, want, rtol=1e-4, atol=1e-6):
+            return None
+        for wrong, message in mistakes:
+            if torch.allclose(y, wrong, rtol=1e-4, atol=1e-6):
+                return message
+        return ("y is not TD3's target on the checker's batch, and no classic mistake gives it: check each"
+                " part against the lesson's, in order")
+
+    _exercise("check_td3_target", [("the target on a real batch", target)], fn, (DDPGAgent, *_LIBRARY_UPDATE,
+              *_TD_TARGETS), "write the target yourself")
 
 
 # ---------------------------------------------------------------------------

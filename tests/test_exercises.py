@@ -397,6 +397,71 @@ def test_td_target_checker_agrees_with_the_library_on_n_step_transitions():
     torch.testing.assert_close(library.float(), mine)
 
 
+# -- TD3's target -----------------------------------------------------------------------------------
+
+
+def td3_target_with(critics="critic_targets", actor="actor_target", pick=torch.minimum, scale=True, clip=True,
+                    bounds=True, which=slice(None), gamma=False, done=True, detach=True, own_noise=False,
+                    in_place=False, squeeze=True, smooth=True):
+    """A learner's TD3 target, right unless told to make one classic mistake."""
+    def y(agent, batch, noise):
+        c = agent.config
+        if own_noise:
+            noise = torch.randn_like(noise)
+        with torch.set_grad_enabled(not detach):
+            smoothing = noise.mul_(c.target_noise) if in_place else noise * c.target_noise if scale else noise
+            if clip:
+                smoothing = smoothing.clamp(-c.target_noise_clip, c.target_noise_clip)
+            a = getattr(agent, actor)(batch.next_obs) + (smoothing if smooth else 0)
+            if bounds:
+                a = a.clamp(-1, 1)
+            values = [q(batch.next_obs, a) for q in getattr(agent, critics)[which]]
+            next_q = functools.reduce(pick, values)
+            next_q = next_q.squeeze(1) if squeeze else next_q
+            discount = c.gamma if gamma else batch.discounts
+            return batch.rewards + discount * (1 - batch.terminated if done else 1) * next_q
+    return y
+
+
+def test_td3_target_checker_passes_a_right_answer(capsys):
+    rl.check_td3_target(td3_target_with())
+    assert capsys.readouterr().out == "check_td3_target: the check passed\n"
+
+
+@pytest.mark.parametrize("wrong, reason", [
+    (td3_target_with(pick=torch.maximum), "the larger of the two target critics"),
+    (td3_target_with(critics="critics"), "critics being trained"),
+    (td3_target_with(actor="actor_local"), "actor being trained"),
+    (td3_target_with(scale=False), "scale it by agent.config.target_noise"),
+    (td3_target_with(clip=False), "the noise was not clipped"),
+    (td3_target_with(bounds=False), "outside \\[-1, 1\\]"),
+    (td3_target_with(which=slice(0, 1)), "one target critic's value for both"),
+    (td3_target_with(which=slice(1, 2)), "one target critic's value for both"),
+    (td3_target_with(gamma=True), "own discount"),
+    (td3_target_with(done=False), "a terminal transition bootstrapped"),
+    (td3_target_with(detach=False), "carries a gradient"),
+    (td3_target_with(own_noise=True), "use the `noise` given"),
+    (td3_target_with(in_place=True), "changed `noise` in place"),
+    (td3_target_with(squeeze=False), "shape \\(B,\\)"),
+    (td3_target_with(smooth=False), "no smoothing"),
+])
+def test_td3_target_checker_names_what_is_wrong(wrong, reason):
+    with pytest.raises(AssertionError, match=reason):
+        rl.check_td3_target(wrong)
+
+
+def test_td3_target_checker_refuses_the_library_s_target():
+    for shortcut, called in [(lambda agent, batch, noise: agent.target_values(batch, noise), "DDPGAgent.target_values"),
+                             (lambda agent, batch, noise: rl.td_target(batch.rewards, batch.rewards, batch.terminated,
+                                                                       batch.discounts), "td_target")]:
+        with pytest.raises(rl.CheckFailed) as refused:
+            rl.check_td3_target(shortcut)
+        assert str(refused.value) == f"check_td3_target: your answer calls `reacher_lib`'s own {called};" \
+                                     " write the target yourself"
+    with pytest.raises(rl.CheckFailed, match="that is `reacher_lib`'s own DDPGAgent.target_values"):
+        rl.check_td3_target(rl.DDPGAgent.target_values)
+
+
 # -- the critic's and the actor's losses ----------------------------------------------------------
 
 
