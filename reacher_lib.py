@@ -31,6 +31,7 @@ import ast
 import collections
 import contextlib
 import copy
+import csv
 import ctypes
 import dataclasses
 import dis
@@ -158,6 +159,7 @@ GRAVITY = 9.81  # units/s^2, downwards (Unity's default)
 PHYSICS_STEPS_PER_STEP = 4  # the action is held for this many physics steps
 STEPS_PER_SECOND = 1 / (PHYSICS_STEPS_PER_STEP * PHYSICS_DT)  # 12.5 decisions a second of the arms' time
 MAX_STEPS = 1000  # decision steps per episode, then every arm is truncated
+EVALUATION_SEED = 1000  # `evaluate`, `render` and `overestimation` start here: seeds 0 to 999 are for training runs
 NUM_ARMS = 20  # the course's version of the task; the original also shipped one arm
 REWARD_PER_PHYSICS_STEP = 0.01  # paid for every physics step the hand is inside the goal
 SOLVE_THRESHOLD = 30.0  # solved: the mean episode score over SOLVE_WINDOW consecutive episodes reaches this
@@ -3940,6 +3942,38 @@ def greedy_policy(agent: DDPGAgent) -> Callable[[np.ndarray], np.ndarray]:
     return lambda obs: agent.act(obs, explore=False)
 
 
+def measure_overestimation(agent: DDPGAgent, episodes: int = 10, horizon: int = 700, seed: int = EVALUATION_SEED
+                           ) -> dict[str, np.ndarray]:
+    """How far the agent's critic lies above what its actor collects (Fujimoto et al. 2018, figure 1).
+
+    In each of `episodes` episodes (goals seeded seed, seed + 1, ...) the agent first explores as its
+    training left it, with its last noise, for a number of steps drawn uniformly from [0, MAX_STEPS):
+    it reaches the kind of state its buffer holds. There the first critic's Q(s, mu(s)) is read for
+    every arm; then the actor plays on without noise for `horizon` steps and collects
+    sum_k gamma^k r_k, what Q(s, mu(s)) estimates (but for a share gamma^horizon of it, 0.1 % at
+    700). Returns {"episode", "start", "arm", "q", "returns"}, arrays of one entry per arm and episode.
+    """
+    rng, gamma = np.random.default_rng(seed), agent.config.gamma
+    found: dict[str, list] = {"episode": [], "start": [], "arm": [], "q": [], "returns": []}
+    with ReacherEnv(agent.num_arms, max_steps=MAX_STEPS + _check_positive_int(horizon, "horizon")) as env:
+        for episode in range(_check_positive_int(episodes, "episodes")):
+            start = int(rng.integers(MAX_STEPS))
+            agent.reset()
+            obs, _ = env.reset(seed=seed + episode)
+            for _ in range(start):
+                obs = env.step(agent.act(obs))[0]
+            with torch.no_grad():
+                q = agent.critics[0](torch.from_numpy(obs), torch.from_numpy(agent.act(obs, explore=False)))
+            returns, discount = np.zeros(agent.num_arms), 1.0
+            for _ in range(horizon):
+                obs, rewards = env.step(agent.act(obs, explore=False))[:2]
+                returns += discount * rewards
+                discount *= gamma
+            for key, value in zip(found, (episode, start, np.arange(agent.num_arms), q.squeeze(1).numpy(), returns)):
+                found[key].append(np.broadcast_to(value, (agent.num_arms,)))
+    return {key: np.concatenate(values) for key, values in found.items()}
+
+
 def plot_scores(history: TrainingHistory | ScoreTracker, threshold: float = SOLVE_THRESHOLD, ax=None):
     """Episode scores, their trailing window mean, the solve threshold and the solving episode.
 
@@ -4725,7 +4759,6 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
 SHIPPED_CHECKPOINT = os.path.join(NOTEBOOKS if os.path.isdir(NOTEBOOKS) else MODULE_FOLDER, "trained_agent.pt")
 
 
-EVALUATION_SEED = 1000  # `evaluate` and `render` start here: seeds 0 to 999 are for training runs
 
 
 def machine() -> dict:
@@ -4871,6 +4904,29 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
     print(f"{which}, {args.episodes} episode(s), {agent.num_arms} arms, seed {args.seed}: mean score"
           f" {result['mean_score']:.2f} +- {result['std_score']:.2f} (from {result['min_score']:.2f}"
           f" to {result['max_score']:.2f})")
+
+
+def _cmd_overestimation(args: argparse.Namespace) -> None:
+    paths = [run if run.endswith(".pt") else os.path.join(run, "agent.pt") for run in args.runs]
+    agents = [_load_agent(path) for path in paths]  # every file read before minutes of work
+    _make_writable_folder(os.path.dirname(os.path.abspath(args.out)), "overestimation")
+    rows = []
+    with _progress("overestimation", len(agents), "agent", args.quiet) as bar:
+        for run, agent in zip(args.runs, agents):
+            found = measure_overestimation(agent, args.episodes, args.horizon, args.seed)
+            rows += [(run, *row) for row in zip(*found.values())]
+            bias = found["q"] - found["returns"]
+            bar.write(f"{run}: Q {found['q'].mean():.3f}, return {found['returns'].mean():.3f}, Q - return"
+                      f" {bias.mean():+.3f} ({100 * bias.mean() / found['returns'].mean():+.0f} %)")
+            bar.update()
+    with open(args.out, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["run", "episode", "start", "arm", "q", "return"])
+        writer.writerows((run, e, s, a, f"{q:.6f}", f"{g:.6f}") for run, e, s, a, q, g in rows)
+    with open(os.path.splitext(args.out)[0] + ".json", "w") as f:
+        json.dump({"command": " ".join(["python reacher_lib.py", *args.argv]), "episodes": args.episodes,
+                   "horizon": args.horizon, "seed": args.seed, "machine": machine()}, f, indent=2)
+    print(f"wrote {args.out} ({len(rows)} states) and its command beside it")
 
 
 def _cmd_render(args: argparse.Namespace) -> None:
@@ -5275,7 +5331,7 @@ def _add_train_command(commands) -> None:
 
 
 def _add_agent_commands(commands) -> None:
-    """`evaluate` and `render`: what a trained agent does."""
+    """`evaluate`, `overestimation` and `render`: what a trained agent does."""
     checkpoint = dict(nargs="?", default=SHIPPED_CHECKPOINT, help="a checkpoint from `train` (its agent.pt) or"
                       " `DDPGAgent.save` (default: the shipped agent, notebooks/trained_agent.pt)")
     seed = dict(type=_seed, default=EVALUATION_SEED, metavar="S",
@@ -5289,6 +5345,18 @@ def _add_agent_commands(commands) -> None:
     evaluate_cmd.add_argument("--json", action="store_true", help="print one JSON object (default: a line of text)")
     evaluate_cmd.add_argument("--quiet", **quiet)
     evaluate_cmd.set_defaults(run=_cmd_evaluate)
+    over = commands.add_parser("overestimation", help="the critic's Q against the discounted return its actor"
+                               " then collects, at states its training reaches (for TD3's notebook)")
+    over.add_argument("runs", nargs="+", metavar="RUN", help="run folders holding an agent.pt, or checkpoints")
+    over.add_argument("--out", type=_file_ending(".csv"), required=True, metavar="FILE.csv",
+                      help="the CSV to write, one row per state; its command goes beside it in FILE.json (required)")
+    over.add_argument("--episodes", type=_positive_int, default=10, metavar="N",
+                      help="episodes per agent, each giving one state per arm (default: %(default)s)")
+    over.add_argument("--horizon", type=_positive_int, default=700, metavar="N",
+                      help="steps of each discounted return (default: %(default)s)")
+    over.add_argument("--seed", **seed)
+    over.add_argument("--quiet", **quiet)
+    over.set_defaults(run=_cmd_overestimation)
     render_cmd = commands.add_parser("render", help="save an animated GIF of a trained agent's arms")
     render_cmd.add_argument("checkpoint", **checkpoint)
     render_cmd.add_argument("--out", type=_file_ending(".gif"), required=True, metavar="FILE.gif",

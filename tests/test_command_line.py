@@ -57,6 +57,15 @@ def test_a_negative_seed_is_one_argparse_line_naming_what_a_seed_is(capsys, comm
                                     " number from 0 up, got '-1'")
 
 
+def test_overestimation_names_a_run_without_an_agent_before_any_work_and_writes_only_a_csv(capsys, tmp_path):
+    with pytest.raises(SystemExit) as stop:
+        rl.main(["overestimation", str(ROOT / "notebooks"), "--out", str(tmp_path / "o.csv")])
+    assert stop.value.code == f"reacher_lib.py: no checkpoint at {ROOT / 'notebooks' / 'agent.pt'}"
+    assert "argument --out: expected a file name ending in .csv" in refused(capsys, "overestimation", "run",
+                                                                          "--out", "o.txt")
+    assert not (tmp_path / "o.csv").exists()
+
+
 def test_render_writes_only_a_gif_and_bench_plots_only_a_png(capsys):
     for out in ("arms.png", "arms", ".gif"):
         assert "argument --out: expected a file name ending in .gif" in refused(capsys, "render", "--out", out)

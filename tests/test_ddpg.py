@@ -570,6 +570,38 @@ def test_twin_critic_agent_round_trips_and_refuses_a_single_critic_checkpoint(tm
         filled_agent(twin_critics=True).load(tmp_path / "single.pt")
 
 
+def test_the_target_with_given_noise_is_the_critics_target_and_draws_nothing():
+    agent = filled_agent(twin_critics=True, target_noise=0.2, target_noise_clip=0.3, gamma=0.9)
+    batch = agent.buffer.sample(16)
+    noise = torch.randn(16, 4, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        a = (agent.actor_target(batch.next_obs) + (0.2 * noise).clamp(-0.3, 0.3)).clamp(-1, 1)
+        q = torch.minimum(*(target(batch.next_obs, a).squeeze(1) for target in agent.critic_targets))
+    state = agent._smoothing_rng.get_state()
+    y = agent.target_values(batch, noise)
+    torch.testing.assert_close(y, batch.rewards + batch.discounts * q)  # no terminal transitions here
+    assert torch.equal(agent._smoothing_rng.get_state(), state) and not y.requires_grad
+    assert not torch.equal(agent.target_values(batch), agent.target_values(batch))  # its own draws, one each
+
+
+def test_overestimation_reads_the_critic_where_exploring_stops_and_sums_the_greedy_actors_discounted_rewards(
+        tmp_path):
+    rl.DDPGAgent(33, 4, 2, rl.DDPGConfig(actor_hidden=(16, 16), critic_hidden=(16, 16), warmup_steps=0), seed=0,
+                 obs_scale=rl.OBSERVATION_SCALE).save(tmp_path / "agent.pt")
+
+    def measured(horizon):  # the same agent, its generators from the seed it records, each time
+        return rl.measure_overestimation(rl.DDPGAgent.from_checkpoint(tmp_path / "agent.pt"), episodes=2,
+                                         horizon=horizon, seed=5)
+
+    short, longer = measured(20), measured(40)
+    assert list(short) == ["episode", "start", "arm", "q", "returns"]
+    assert list(short["episode"]) == [0, 0, 1, 1] and list(short["arm"]) == [0, 1, 0, 1]
+    assert ((0 <= short["start"]) & (short["start"] < rl.MAX_STEPS)).all()
+    np.testing.assert_array_equal(short["q"], longer["q"])  # the same states, from the same seed
+    assert (short["returns"] <= longer["returns"]).all()  # rewards are never negative: more steps add to it
+    assert (longer["returns"] <= 0.04 * sum(0.99 ** k for k in range(40)) + 1e-9).all()
+
+
 @pytest.mark.parametrize("field, value", [("policy_delay", 0), ("target_noise", -0.1), ("target_noise_clip", 0.0),
                                           ("twin_critics", "yes"), ("learn_slowdown", 0), ("learn_every_max", 0)])
 def test_td3_options_reject_bad_values(field, value):

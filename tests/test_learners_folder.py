@@ -52,7 +52,7 @@ def test_a_moved_exercises_folder_runs_without_the_clone_it_came_from(tmp_path):
         assert "notebooks/" not in prose and "answers' copy" not in prose and "the clone" not in prose, path.name
     # the first notebook, and one that reads recorded runs, give their stored outputs there
     done = subprocess.run([sys.executable, "-m", "pytest", "--nbval", "--nbval-current-env", "-p", "no:cacheprovider",
-                           "-q", "00_start_here.ipynb", "11_appendix_the_overlapped_loop.ipynb"], cwd=folder,
+                           "-q", "00_start_here.ipynb", "12_appendix_the_overlapped_loop.ipynb"], cwd=folder,
                           capture_output=True, text=True, timeout=600, env=without_the_clone())
     assert done.returncode == 0, done.stdout[-3000:]
     # and its module's commands find the shipped agent beside it

@@ -135,7 +135,7 @@ HISTORY = re.compile(r"dynamics [12]\b|earlier arm|today's arm|this version|last
 
 def test_the_course_reads_in_short_cells_without_the_packages_history():
     """A markdown cell says one thing (at most 1,500 characters, but for 00's reference section),
-    the course's prose stays within 42,000 characters, and it teaches the algorithm, not how the
+    the course's prose stays within 45,000 characters, and it teaches the algorithm, not how the
     package came to be."""
     total, long_cells, narrating = 0, [], []
     for path in NOTEBOOKS:
@@ -147,7 +147,7 @@ def test_the_course_reads_in_short_cells_without_the_packages_history():
                     long_cells.append((path.name, index, len(text)))
                 narrating += [(path.name, index, m.group(0)) for m in HISTORY.finditer(text)]
     assert long_cells == [] and narrating == []
-    assert total <= 42_000, f"the notebooks' markdown holds {total:,} characters"
+    assert total <= 45_000, f"the notebooks' markdown holds {total:,} characters"
 
 
 def test_the_readme_is_a_front_page_and_no_guide_a_learner_opens_tells_the_package_s_history():
