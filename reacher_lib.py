@@ -3737,7 +3737,7 @@ def check_learn(fn: Callable) -> None:
         return losses if isinstance(losses, dict) and {"critic_loss", "actor_loss"} <= set(losses) else None
 
     _check_update("check_learn", update, fn, (*_LIBRARY_UPDATE, _agent_methods_but(
-        DDPGAgent.critic_loss, DDPGAgent.actor_loss, DDPGAgent.update_targets)),
+        DDPGAgent.critic_loss, DDPGAgent.target_values, DDPGAgent.actor_loss, DDPGAgent.update_targets)),
                   "the two losses as numbers in a dict with the keys 'critic_loss' and 'actor_loss'")
 
 

@@ -783,7 +783,8 @@ def test_exercises_command_writes_the_notebooks_without_their_answers(tmp_path):
     shipped_names = sorted(p.name for p in (root / "notebooks").glob("*.ipynb"))
     assert sorted(p.name for p in tmp_path.glob("*.ipynb")) == shipped_names  # the folder works on its own
     written = ["02_replay_buffer.ipynb", "03_exploration_noise.ipynb", "04_actor_and_critic.ipynb",
-               "05_the_losses_and_the_update.ipynb", "09_your_own_ddpg.ipynb"]
+               "05_the_losses_and_the_update.ipynb", "09_your_own_ddpg.ipynb",
+               "11_td3_against_an_optimistic_critic.ipynb"]
     assert [line.strip() for line in done.stdout.splitlines()[1:-1]] == written
     questions = ["06_training_and_the_solve_criterion.ipynb", "07_the_trained_agent.ipynb", "10_failure_modes.ipynb"]
     for name in sorted(set(shipped_names) - set(written)):
