@@ -186,11 +186,11 @@ def _made_here(recorded: dict) -> str | None:
     return None
 
 
-@pytest.mark.parametrize("run", ["seed0", "overlapped_seed0"])
+@pytest.mark.parametrize("run", ["default_runs/seed0", "default_runs/overlapped_seed0", "td3_runs/td3"])
 def test_a_committed_run_comes_out_again_to_the_last_digit(run, tmp_path):
-    """The first two episodes of a recorded default run, made again by `train` from its summary:
-    every column of scores.csv but the times is the one committed, in both loops."""
-    folder = os.path.join(ROOT, "notebooks", "default_runs", run)
+    """The first two episodes of a recorded run, made again by `train` from its summary: every
+    column of scores.csv but the times is the one committed, in both loops and with TD3's changes."""
+    folder = os.path.join(ROOT, "notebooks", run)
     with open(os.path.join(folder, "summary.json")) as f:
         summary = json.load(f)
     if (why := _made_here(summary["machine"])) is not None:
