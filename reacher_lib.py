@@ -36,6 +36,7 @@ import ctypes
 import dataclasses
 import dis
 import functools
+import inspect
 import itertools
 import json
 import math
@@ -50,6 +51,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import textwrap
 import threading
 import time
 import traceback
@@ -1612,7 +1614,7 @@ def _polyak(pairs: _TensorPairs, tau: float) -> None:
 
 @dataclass
 class DDPGConfig:
-    """Everything that sets how a DDPGAgent learns. `help(DDPGConfig)` lists each field."""
+    """Everything that sets how a DDPGAgent learns; `help(DDPGConfig)` shows each field below."""
 
     buffer_size: int = 1_000_000
     """Transitions the replay buffer keeps; the oldest are overwritten first."""
@@ -1721,6 +1723,21 @@ class DDPGConfig:
             return self.learn_every
         doublings = (episode - 1) // self.learn_slowdown
         return max(self.learn_every, min(self.learn_every_max, self.learn_every * 2**doublings))
+
+
+def _with_field_docs(cls: type) -> type:
+    """`cls` (a dataclass) with the docstring under each of its fields added to its own, so that
+    help() shows them: Python keeps no docstring of an attribute."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
+    cls.__doc__ += "\n\nFields (default):\n\n" + "\n".join(
+        textwrap.fill(f"{f.name} ({f.default!r}): {docs[f.name]}", 96, subsequent_indent="    ")
+        for f in dataclasses.fields(cls))
+    return cls
+
+
+DDPGConfig = _with_field_docs(DDPGConfig)
 
 
 #: The best of the settings measured for one arm, which `train --arms 1` uses: one arm learns per

@@ -238,6 +238,8 @@ def test_every_config_field_has_a_docstring():
     for field in dataclasses.fields(rl.DDPGConfig):
         line = next(i for i, text in enumerate(source.splitlines()) if text.strip().startswith(field.name + ":"))
         assert source.splitlines()[line + 1].strip().startswith('"""'), field.name
+        doc = source.splitlines()[line + 1].strip().strip('"').split(".")[0]  # its first sentence, or line
+        assert f"{field.name} ({field.default!r}): {doc}" in " ".join(rl.DDPGConfig.__doc__.split()), field.name
 
 
 @pytest.mark.parametrize("field, value", [("gamma", 1.5), ("tau", 0.0), ("batch_size", 0), ("lr_actor", -1e-3),
