@@ -36,9 +36,9 @@ import ctypes
 import dataclasses
 import dis
 import functools
-import inspect
 import itertools
 import json
+import linecache
 import math
 import operator
 import os
@@ -1727,8 +1727,12 @@ class DDPGConfig:
 
 def _with_field_docs(cls: type) -> type:
     """`cls` (a dataclass) with the docstring under each of its fields added to its own, so that
-    help() shows them: Python keeps no docstring of an attribute."""
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    help() shows them: Python keeps no docstring of an attribute. Only the class's own lines are
+    parsed (inspect.getsource would parse the whole module, a quarter of a second at every import)."""
+    lines = linecache.getlines(sys.modules[cls.__module__].__file__)
+    start = lines.index(f"class {cls.__name__}:\n")
+    end = next(i for i in range(start + 1, len(lines)) if lines[i][:1] not in ("", " ", "\n"))
+    body = ast.parse("".join(lines[start:end])).body[0].body
     docs = {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
             if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)}
     cls.__doc__ += "\n\nFields (default):\n\n" + "\n".join(
@@ -1997,6 +2001,7 @@ def _naming(path: str | os.PathLike) -> Iterator[None]:
 
 
 def _agent_from_checkpoint(cls: type, path: str | os.PathLike, seed: int | None) -> "DDPGAgent":
+    """`DDPGAgent.from_checkpoint`."""
     state = _load_checkpoint(path)
     with _naming(path):
         _check_agent_state(state)
@@ -4774,8 +4779,6 @@ def write_exercises(out: str | os.PathLike, notebooks: str | os.PathLike = NOTEB
 #: The trained agent shipped with the package (see notebooks/trained_agent.md for how it was made);
 #: a learner's exercises folder holds it beside its copy of the module.
 SHIPPED_CHECKPOINT = os.path.join(NOTEBOOKS if os.path.isdir(NOTEBOOKS) else MODULE_FOLDER, "trained_agent.pt")
-
-
 
 
 def machine() -> dict:
